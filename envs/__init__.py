@@ -1,0 +1,45 @@
+"""guider_envs: the Maritime and Terrestrial multi-robot navigation simulators of GUIDER (numpy only)."""
+
+from guider_envs.config import (
+    MARITIME_PHYSICS,
+    REWARD_PRESETS,
+    TERRESTRIAL_PHYSICS,
+    PhysicsConfig,
+    RewardConfig,
+    ScenarioConfig,
+    SpawnRules,
+    reward_preset,
+)
+from guider_envs.curriculum import Curriculum, CurriculumStage, paper_curriculum, reference_curriculum
+from guider_envs.observation import DEFAULT_LAYOUT, ObservationLayout, Situation, decode_situation, min_clearance
+from guider_envs.scenario import Scenario, ScenarioError, generate_scenario
+from guider_envs.world import N_ACTIONS, BatchedWorld, StepResult
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DEFAULT_LAYOUT",
+    "MARITIME_PHYSICS",
+    "N_ACTIONS",
+    "REWARD_PRESETS",
+    "TERRESTRIAL_PHYSICS",
+    "BatchedWorld",
+    "Curriculum",
+    "CurriculumStage",
+    "ObservationLayout",
+    "PhysicsConfig",
+    "RewardConfig",
+    "Scenario",
+    "ScenarioConfig",
+    "ScenarioError",
+    "Situation",
+    "SpawnRules",
+    "StepResult",
+    "decode_situation",
+    "generate_scenario",
+    "min_clearance",
+    "paper_curriculum",
+    "reference_curriculum",
+    "reward_preset",
+]
+import guider_envs.registration  # noqa: E402,F401  (registers the gymnasium ids)

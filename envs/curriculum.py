@@ -1,0 +1,90 @@
+"""Training curricula: scenario stages keyed by joint world steps.
+
+A *joint world step* is one decision of one world (all its robots at once), the unit of the paper's Table 1 and of
+the reference code. With ``n_worlds`` worlds stepping together, each batched step advances it by ``n_worlds``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from guider_envs.config import ScenarioConfig
+
+
+@dataclass(frozen=True)
+class CurriculumStage:
+    """One stage: from ``start_step`` (joint world steps, inclusive) on, worlds are built from ``scenario``."""
+
+    start_step: int
+    scenario: ScenarioConfig
+
+
+class Curriculum:
+    """
+    An ordered schedule of :class:`CurriculumStage`; the first stage must start at 0.
+
+    :param stages: Stages with strictly increasing ``start_step``.
+    """
+
+    def __init__(self, stages: list[CurriculumStage]) -> None:
+        if not stages:
+            raise ValueError("a curriculum needs at least one stage")
+        if stages[0].start_step != 0:
+            raise ValueError(f"the first curriculum stage must start at step 0, got {stages[0].start_step}")
+        for prev, nxt in zip(stages, stages[1:]):
+            if nxt.start_step <= prev.start_step:
+                raise ValueError(f"curriculum stages must start at increasing steps, got {prev.start_step} then {nxt.start_step}")
+        self.stages = list(stages)
+
+    def stage_index(self, joint_steps: int) -> int:
+        """Index of the stage in force after ``joint_steps`` joint world steps."""
+        index = 0
+        for i, stage in enumerate(self.stages):
+            if joint_steps >= stage.start_step:
+                index = i
+        return index
+
+    def scenario_at(self, joint_steps: int) -> ScenarioConfig:
+        return self.stages[self.stage_index(joint_steps)].scenario
+
+    @property
+    def max_robots(self) -> int:
+        return max(stage.scenario.n_robots for stage in self.stages)
+
+    def __len__(self) -> int:
+        return len(self.stages)
+
+    def __repr__(self) -> str:
+        parts = ", ".join(
+            f"{s.start_step}: {s.scenario.n_robots}r/{s.scenario.n_obstacles}o/{s.scenario.n_vortices}v/{s.scenario.min_start_goal:g}m"
+            for s in self.stages
+        )
+        return f"Curriculum({parts})"
+
+
+def paper_curriculum(currents: bool = True, stage_steps: int = 500_000, seed: int | None = None) -> Curriculum:
+    """
+    GUIDER Table 1: three stages of ``stage_steps`` joint world steps (0.5 M each in the paper, 1.5 M total):
+    robots 3/5/7, obstacles 2/4/6, vortices 2/4/6 (0 without currents), min start-goal 30/35/40 m.
+    """
+    rows = [(3, 2, 2, 30.0), (5, 4, 4, 35.0), (7, 6, 6, 40.0)]
+    return Curriculum(
+        [
+            CurriculumStage(
+                i * stage_steps,
+                ScenarioConfig(n_robots=r, n_obstacles=o, n_vortices=v if currents else 0, min_start_goal=d, seed=seed),
+            )
+            for i, (r, o, v, d) in enumerate(rows)
+        ]
+    )
+
+
+def reference_curriculum(seed: int | None = None) -> Curriculum:
+    """The reference code's six 1 M-step stages (robots 3/5/7..., vortices 4/6/8..., obstacles 0/0/0/6/8/10)."""
+    rows = [(3, 0, 4, 30.0), (5, 0, 6, 35.0), (7, 0, 8, 40.0), (7, 6, 8, 40.0), (7, 8, 8, 40.0), (7, 10, 8, 40.0)]
+    return Curriculum(
+        [
+            CurriculumStage(i * 1_000_000, ScenarioConfig(n_robots=r, n_obstacles=o, n_vortices=v, min_start_goal=d, seed=seed))
+            for i, (r, o, v, d) in enumerate(rows)
+        ]
+    )
