@@ -8,12 +8,16 @@ from guider_envs.config import (
     RewardConfig,
     ScenarioConfig,
     SpawnRules,
+    WORLD_PHYSICS,
+    resolve_world,
     reward_preset,
 )
 from guider_envs.curriculum import Curriculum, CurriculumStage, paper_curriculum, reference_curriculum
 from guider_envs.observation import DEFAULT_LAYOUT, ObservationLayout, Situation, decode_situation, min_clearance
 from guider_envs.scenario import Scenario, ScenarioError, generate_scenario
 from guider_envs.world import N_ACTIONS, BatchedWorld, StepResult
+from guider_envs.parallel_env import MultiRobotParallelEnv
+from guider_envs.navigation_env import NavigationEnv
 
 __version__ = "0.1.0"
 
@@ -23,8 +27,11 @@ __all__ = [
     "N_ACTIONS",
     "REWARD_PRESETS",
     "TERRESTRIAL_PHYSICS",
+    "WORLD_PHYSICS",
     "BatchedWorld",
     "Curriculum",
+    "MultiRobotParallelEnv",
+    "NavigationEnv",
     "CurriculumStage",
     "ObservationLayout",
     "PhysicsConfig",
@@ -37,6 +44,7 @@ __all__ = [
     "StepResult",
     "decode_situation",
     "generate_scenario",
+    "resolve_world",
     "min_clearance",
     "paper_curriculum",
     "reference_curriculum",

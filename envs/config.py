@@ -249,3 +249,35 @@ class ScenarioConfig:
     def replace(self, **changes: object) -> ScenarioConfig:
         """Return a copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+
+
+#: Physics of the named worlds.
+WORLD_PHYSICS: dict[str, PhysicsConfig] = {"maritime": MARITIME_PHYSICS, "terrestrial": TERRESTRIAL_PHYSICS}
+
+
+def resolve_world(
+    world: str = "maritime",
+    scenario: ScenarioConfig | None = None,
+    physics: PhysicsConfig | None = None,
+    rewards: RewardConfig | str | None = None,
+) -> tuple[ScenarioConfig, PhysicsConfig, RewardConfig]:
+    """
+    Turn the user-facing world arguments into configs: the world name gives the physics (unless ``physics`` is
+    given), the default scenario is ``ScenarioConfig()`` (without vortices when there are no currents), and a reward
+    preset name gives the reward terms.
+    """
+    if world not in WORLD_PHYSICS:
+        raise ValueError(f"Unknown world {world!r}; choose one of {sorted(WORLD_PHYSICS)}")
+    if physics is None:
+        physics = WORLD_PHYSICS[world]
+    elif not isinstance(physics, PhysicsConfig):
+        raise ValueError(f"physics must be a PhysicsConfig or None, got {type(physics).__name__}")
+    if scenario is None:
+        scenario = ScenarioConfig() if physics.currents else ScenarioConfig(n_vortices=0)
+    elif not isinstance(scenario, ScenarioConfig):
+        raise ValueError(f"scenario must be a ScenarioConfig or None, got {type(scenario).__name__}")
+    if rewards is None or isinstance(rewards, str):
+        rewards = reward_preset(rewards or "paper")
+    elif not isinstance(rewards, RewardConfig):
+        raise ValueError(f"rewards must be a RewardConfig, a preset name or None, got {type(rewards).__name__}")
+    return scenario, physics, rewards

@@ -16,39 +16,15 @@ gives every robot its own VecEnv slot. For multi-agent libraries use the Petting
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from guider_envs.config import MARITIME_PHYSICS, TERRESTRIAL_PHYSICS, PhysicsConfig, RewardConfig, ScenarioConfig, reward_preset
+from guider_envs.config import PhysicsConfig, RewardConfig, ScenarioConfig, resolve_world
 from guider_envs.scenario import Scenario
 from guider_envs.world import N_ACTIONS, BatchedWorld
-
-WORLD_PHYSICS = {"maritime": MARITIME_PHYSICS, "terrestrial": TERRESTRIAL_PHYSICS}
-
-
-def resolve_world(
-    world: str = "maritime",
-    scenario: ScenarioConfig | None = None,
-    physics: PhysicsConfig | None = None,
-    rewards: RewardConfig | str | None = None,
-) -> tuple[ScenarioConfig, PhysicsConfig, RewardConfig]:
-    """
-    Turn the user-facing world arguments into configs: a world name gives the physics (unless ``physics`` is given),
-    a default scenario (no vortices without currents) and a reward preset name gives the reward terms.
-    """
-    if physics is None:
-        if world not in WORLD_PHYSICS:
-            raise ValueError(f"Unknown world {world!r}; choose one of {sorted(WORLD_PHYSICS)}")
-        physics = WORLD_PHYSICS[world]
-    if scenario is None:
-        scenario = ScenarioConfig() if physics.currents else ScenarioConfig(n_vortices=0)
-    if rewards is None or isinstance(rewards, str):
-        rewards = reward_preset(rewards or "paper")
-    return scenario, physics, rewards
-
 
 class NavigationEnv(gym.Env):
     """
@@ -63,7 +39,7 @@ class NavigationEnv(gym.Env):
     :param n_robots: Override of ``scenario.n_robots`` (and likewise the other counts, for ``gym.make`` kwargs).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(
         self,
@@ -124,7 +100,7 @@ class NavigationEnv(gym.Env):
         scenario = (options or {}).get("scenario")
         if scenario is not None:
             if not isinstance(scenario, Scenario):
-                raise TypeError(f"options['scenario'] must be a guider_envs.Scenario, got {type(scenario).__name__}")
+                raise ValueError(f"options['scenario'] must be a guider_envs.Scenario, got {type(scenario).__name__}")
             self.world.load_scenario(0, scenario)
         else:
             self.world.reset_worlds([0])

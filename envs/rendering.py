@@ -95,7 +95,10 @@ def _draw_currents(ax: Any, world: BatchedWorld, index: int, map_size: float) ->
         )
     )
     clockwise = world.vortex_clockwise[index]
-    for mask, marker, color in ((clockwise, r"$\circlearrowright$", _CLOCKWISE_COLOR), (~clockwise, r"$\circlearrowleft$", _COUNTER_CLOCKWISE_COLOR)):
+    for mask, marker, color in (
+        (clockwise, r"$\circlearrowright$", _CLOCKWISE_COLOR),
+        (~clockwise, r"$\circlearrowleft$", _COUNTER_CLOCKWISE_COLOR),
+    ):
         if mask.any():
             ax.scatter(xy[mask, 0], xy[mask, 1], s=260, marker=marker, color=color, linewidths=0.5, zorder=2)
 
@@ -123,7 +126,12 @@ def render_world(
     :return: ``(H, W, 3)`` uint8 frame.
     """
     index = _check_world_index(world, index)
-    if isinstance(size_inches, bool) or not isinstance(size_inches, (int, float)) or not math.isfinite(size_inches) or size_inches <= 0:
+    if (
+        isinstance(size_inches, bool)
+        or not isinstance(size_inches, (int, float))
+        or not math.isfinite(size_inches)
+        or size_inches <= 0
+    ):
         raise ValueError(f"size_inches must be a positive finite number, got {size_inches!r}")
     if isinstance(dpi, bool) or not isinstance(dpi, (int, np.integer)) or dpi < 1:
         raise ValueError(f"dpi must be a positive integer, got {dpi!r}")
@@ -185,7 +193,9 @@ def render_world(
     if show_trajectories and world.trajectories is not None:
         path = world.trajectory(index)  # (T, R, 2)
         if len(path) > 1:
-            ax.add_collection(LineCollection(path.transpose(1, 0, 2), colors=colors, linewidths=1.2, alpha=0.8, zorder=3))
+            ax.add_collection(
+                LineCollection(list(path.transpose(1, 0, 2)), colors=colors, linewidths=1.2, alpha=0.8, zorder=3)
+            )
 
     active = world.active[index]
     reached = world.reached[index] & ~world.collided[index]  # a collision in the arrival step counts as a collision
@@ -211,16 +221,34 @@ def render_world(
     )
     heading = world.headings[index]
     tips = positions + 2.0 * physics.robot_radius * np.stack([heading.real, heading.imag], axis=-1)
-    ax.add_collection(LineCollection(np.stack([positions, tips], axis=1), colors="k", linewidths=1.5, zorder=5))
+    ax.add_collection(LineCollection(list(np.stack([positions, tips], axis=1)), colors="k", linewidths=1.5, zorder=5))
     if reached.any():
         ax.scatter(positions[reached, 0], positions[reached, 1], s=120, marker=r"$\checkmark$", color="darkgreen", zorder=6)
     if collided.any():
-        ax.scatter(positions[collided, 0], positions[collided, 1], s=120, marker="X", color="darkred", edgecolors="w", zorder=6)
+        ax.scatter(
+            positions[collided, 0], positions[collided, 1], s=120, marker="X", color="darkred", edgecolors="w", zorder=6
+        )
 
     if has_current:
         handles = [
-            Line2D([], [], linestyle="none", marker=r"$\circlearrowright$", markersize=12, color=_CLOCKWISE_COLOR, label="clockwise"),
-            Line2D([], [], linestyle="none", marker=r"$\circlearrowleft$", markersize=12, color=_COUNTER_CLOCKWISE_COLOR, label="counter-cw"),
+            Line2D(
+                [],
+                [],
+                linestyle="none",
+                marker=r"$\circlearrowright$",
+                markersize=12,
+                color=_CLOCKWISE_COLOR,
+                label="clockwise",
+            ),
+            Line2D(
+                [],
+                [],
+                linestyle="none",
+                marker=r"$\circlearrowleft$",
+                markersize=12,
+                color=_COUNTER_CLOCKWISE_COLOR,
+                label="counter-cw",
+            ),
         ]
         ax.legend(handles=handles, loc="upper right", fontsize="x-small", framealpha=0.7)
     kind = "maritime" if physics.currents else "terrestrial"
@@ -304,7 +332,9 @@ def rollout_frames(
     index = _check_world_index(world, index)
     if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
         raise ValueError(f"every must be a positive integer, got {every!r}")
-    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 0):
+    if max_steps is not None and (
+        isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 0
+    ):
         raise ValueError(f"max_steps must be None or a non-negative integer, got {max_steps!r}")
     frames = [render_world(world, index, **render_kwargs)]
     steps = 0

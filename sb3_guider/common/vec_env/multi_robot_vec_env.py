@@ -19,6 +19,8 @@ stepping once; each VecEnv step adds the number of worlds). When a stage boundar
 way ends its episode with ``done=True`` and ``TimeLimit.truncated=True`` (its transitions stay valid), and the worlds
 are rebuilt for the new stage in the same step.
 
+``evaluate_policy`` waits for an episode on every slot, so evaluate on a pool without padding slots.
+
 SB3's ``num_timesteps`` counts slot steps (``n_slots`` per VecEnv step, padding and finished slots included);
 :attr:`MultiRobotVecEnv.joint_steps` counts joint world steps and drives the curriculum.
 """
@@ -36,7 +38,8 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from guider_envs import BatchedWorld, Curriculum, PhysicsConfig, RewardConfig, ScenarioConfig
-from guider_envs.navigation_env import NavigationEnv, resolve_world
+from guider_envs.config import resolve_world
+from guider_envs.navigation_env import NavigationEnv
 from guider_envs.world import N_ACTIONS
 
 KEEP_ACTION = 4  # no acceleration, no turn: what padding and finished slots "do"
