@@ -4,20 +4,20 @@ from guider_envs.config import (
     MARITIME_PHYSICS,
     REWARD_PRESETS,
     TERRESTRIAL_PHYSICS,
+    WORLD_PHYSICS,
     PhysicsConfig,
     RewardConfig,
     ScenarioConfig,
     SpawnRules,
-    WORLD_PHYSICS,
     resolve_world,
     reward_preset,
 )
 from guider_envs.curriculum import Curriculum, CurriculumStage, paper_curriculum, reference_curriculum
+from guider_envs.navigation_env import NavigationEnv
 from guider_envs.observation import DEFAULT_LAYOUT, ObservationLayout, Situation, decode_situation, min_clearance
+from guider_envs.parallel_env import MultiRobotParallelEnv
 from guider_envs.scenario import Scenario, ScenarioError, generate_scenario
 from guider_envs.world import N_ACTIONS, BatchedWorld, StepResult
-from guider_envs.parallel_env import MultiRobotParallelEnv
-from guider_envs.navigation_env import NavigationEnv
 
 __version__ = "0.1.0"
 
@@ -30,9 +30,9 @@ __all__ = [
     "WORLD_PHYSICS",
     "BatchedWorld",
     "Curriculum",
+    "CurriculumStage",
     "MultiRobotParallelEnv",
     "NavigationEnv",
-    "CurriculumStage",
     "ObservationLayout",
     "PhysicsConfig",
     "RewardConfig",
@@ -44,10 +44,10 @@ __all__ = [
     "StepResult",
     "decode_situation",
     "generate_scenario",
-    "resolve_world",
     "min_clearance",
     "paper_curriculum",
     "reference_curriculum",
+    "resolve_world",
     "reward_preset",
 ]
-import guider_envs.registration  # noqa: E402,F401  (registers the gymnasium ids)
+import guider_envs.registration  # noqa: F401  (registers the gymnasium ids)

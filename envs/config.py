@@ -99,7 +99,9 @@ class PhysicsConfig:
             sensor_range=self.sensor_range,
             vortex_core_radius=self.vortex_core_radius,
         )
-        _check_count(name, n_substeps=self.n_substeps, n_obstacle_slots=self.n_obstacle_slots, n_robot_slots=self.n_robot_slots)
+        _check_count(
+            name, n_substeps=self.n_substeps, n_obstacle_slots=self.n_obstacle_slots, n_robot_slots=self.n_robot_slots
+        )
         if self.n_substeps == 0:
             raise ValueError(f"{name}.n_substeps must be >= 1, got 0")
         if len(self.accelerations) != 3 or len(self.turn_rates) != 3:
@@ -244,7 +246,9 @@ class ScenarioConfig:
         if self.seed is not None and (not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0):
             raise ValueError(f"{name}.seed must be None or a non-negative integer, got {self.seed!r}")
         if 2 * self.spawn.robot_margin >= self.map_size:
-            raise ValueError(f"{name}.map_size={self.map_size} leaves no room inside the robot margin {self.spawn.robot_margin}")
+            raise ValueError(
+                f"{name}.map_size={self.map_size} leaves no room inside the robot margin {self.spawn.robot_margin}"
+            )
 
     def replace(self, **changes: object) -> ScenarioConfig:
         """Return a copy with some fields changed (validated again)."""

@@ -6,6 +6,7 @@ the reference code. With ``n_worlds`` worlds stepping together, each batched ste
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 from guider_envs.config import ScenarioConfig
@@ -31,9 +32,11 @@ class Curriculum:
             raise ValueError("a curriculum needs at least one stage")
         if stages[0].start_step != 0:
             raise ValueError(f"the first curriculum stage must start at step 0, got {stages[0].start_step}")
-        for prev, nxt in zip(stages, stages[1:]):
+        for prev, nxt in itertools.pairwise(stages):
             if nxt.start_step <= prev.start_step:
-                raise ValueError(f"curriculum stages must start at increasing steps, got {prev.start_step} then {nxt.start_step}")
+                raise ValueError(
+                    f"curriculum stages must start at increasing steps, got {prev.start_step} then {nxt.start_step}"
+                )
         self.stages = list(stages)
 
     def stage_index(self, joint_steps: int) -> int:
@@ -56,8 +59,8 @@ class Curriculum:
 
     def __repr__(self) -> str:
         parts = ", ".join(
-            f"{s.start_step}: {s.scenario.n_robots}r/{s.scenario.n_obstacles}o/{s.scenario.n_vortices}v/{s.scenario.min_start_goal:g}m"
-            for s in self.stages
+            f"{st.start_step}: {sc.n_robots}r/{sc.n_obstacles}o/{sc.n_vortices}v/{sc.min_start_goal:g}m"
+            for st, sc in ((stage, stage.scenario) for stage in self.stages)
         )
         return f"Curriculum({parts})"
 
@@ -84,7 +87,9 @@ def reference_curriculum(seed: int | None = None) -> Curriculum:
     rows = [(3, 0, 4, 30.0), (5, 0, 6, 35.0), (7, 0, 8, 40.0), (7, 6, 8, 40.0), (7, 8, 8, 40.0), (7, 10, 8, 40.0)]
     return Curriculum(
         [
-            CurriculumStage(i * 1_000_000, ScenarioConfig(n_robots=r, n_obstacles=o, n_vortices=v, min_start_goal=d, seed=seed))
+            CurriculumStage(
+                i * 1_000_000, ScenarioConfig(n_robots=r, n_obstacles=o, n_vortices=v, min_start_goal=d, seed=seed)
+            )
             for i, (r, o, v, d) in enumerate(rows)
         ]
     )

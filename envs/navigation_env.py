@@ -16,7 +16,7 @@ gives every robot its own VecEnv slot. For multi-agent libraries use the Petting
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +25,7 @@ from gymnasium import spaces
 from guider_envs.config import PhysicsConfig, RewardConfig, ScenarioConfig, resolve_world
 from guider_envs.scenario import Scenario
 from guider_envs.world import N_ACTIONS, BatchedWorld
+
 
 class NavigationEnv(gym.Env):
     """
@@ -39,7 +40,7 @@ class NavigationEnv(gym.Env):
     :param n_robots: Override of ``scenario.n_robots`` (and likewise the other counts, for ``gym.make`` kwargs).
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 4}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}  # noqa: RUF012  (gymnasium declares it mutable)
 
     def __init__(
         self,
@@ -59,7 +60,11 @@ class NavigationEnv(gym.Env):
         overrides = {
             k: v
             for k, v in dict(
-                n_robots=n_robots, n_obstacles=n_obstacles, n_vortices=n_vortices, min_start_goal=min_start_goal, map_size=map_size
+                n_robots=n_robots,
+                n_obstacles=n_obstacles,
+                n_vortices=n_vortices,
+                min_start_goal=min_start_goal,
+                map_size=map_size,
             ).items()
             if v is not None
         }
@@ -120,7 +125,7 @@ class NavigationEnv(gym.Env):
         }
         return result.observations[0], float(result.rewards[0].sum()), done_all and not truncated, truncated, info
 
-    def render(self) -> np.ndarray | None:  # type: ignore[override]
+    def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             return None
         from guider_envs.rendering import render_world

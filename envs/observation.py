@@ -140,12 +140,12 @@ def decode_situation(obs: np.ndarray, physics: PhysicsConfig = MARITIME_PHYSICS)
     gx, gy = (float(v) for v in parts["goal"])
     vx, vy = (float(v) for v in parts["velocity"])
     obstacles = []
-    for (x, y, radius), real in zip(parts["obstacles"], parts["obstacle_mask"]):
+    for (x, y, radius), real in zip(parts["obstacles"], parts["obstacle_mask"], strict=False):
         if real:
             d = float(np.hypot(x, y))
             obstacles.append(ObstacleView(float(x), float(y), float(radius), d, d - float(radius) - r))
     robots = []
-    for (x, y, ovx, ovy), real in zip(parts["robots"], parts["robot_mask"]):
+    for (x, y, ovx, ovy), real in zip(parts["robots"], parts["robot_mask"], strict=False):
         if real:
             d = float(np.hypot(x, y))
             robots.append(RobotView(float(x), float(y), float(ovx), float(ovy), d, d - 2 * r))

@@ -13,7 +13,7 @@ ENV_IDS = ("guider/Maritime-v0", "guider/Terrestrial-v0")
 
 def register_envs() -> None:
     """Register the gymnasium ids (idempotent)."""
-    for env_id, world in zip(ENV_IDS, ("maritime", "terrestrial")):
+    for env_id, world in zip(ENV_IDS, ("maritime", "terrestrial"), strict=False):
         if env_id not in gym.registry:
             gym.register(
                 id=env_id,

@@ -93,8 +93,10 @@ def _place_robots(config: ScenarioConfig, rng: np.random.Generator) -> tuple[np.
         far = np.hypot(block[:, 2] - block[:, 0], block[:, 3] - block[:, 1]) >= config.min_start_goal
         for cand in block[far]:
             start, goal = cand[:2], cand[2:]
-            if all(np.hypot(*(start - s)) > rules.robot_spacing and np.hypot(*(goal - g)) > rules.robot_spacing
-                   for s, g in zip(starts, goals)):
+            if all(
+                np.hypot(*(start - s)) > rules.robot_spacing and np.hypot(*(goal - g)) > rules.robot_spacing
+                for s, g in zip(starts, goals, strict=False)
+            ):
                 starts.append(start)
                 goals.append(goal)
                 if len(starts) == config.n_robots:
@@ -103,11 +105,17 @@ def _place_robots(config: ScenarioConfig, rng: np.random.Generator) -> tuple[np.
 
 
 def _vortices_compatible(
-    center: np.ndarray, speed: float, clockwise: bool, centers: list, speeds: list, clockwises: list, config: ScenarioConfig,
+    center: np.ndarray,
+    speed: float,
+    clockwise: bool,
+    centers: list,
+    speeds: list,
+    clockwises: list,
+    config: ScenarioConfig,
     core_radius: float,
 ) -> bool:
     rules = config.spawn
-    for c, v, cw in zip(centers, speeds, clockwises):
+    for c, v, cw in zip(centers, speeds, clockwises, strict=False):
         d = float(np.hypot(*(center - c)))
         if cw == clockwise:
             # Circulation Gamma = 2 pi r_c v; each core's speed must have fallen to v_rel_max at the midpoint spacing.
@@ -135,7 +143,7 @@ def _place_vortices(
                 f"{rc + rules.clearance} m clearance from every start and goal and the spacing rules between cores"
             )
         xy = rng.uniform(0.0, config.map_size, size=(_BLOCK, 2))
-        v_edge = rng.uniform(*physics.vortex_edge_speed, size=_BLOCK)
+        v_edge = rng.uniform(physics.vortex_edge_speed[0], physics.vortex_edge_speed[1], size=_BLOCK)
         clockwise = rng.random(_BLOCK) < 0.5
         draws += _BLOCK
         inside = ((xy >= rc) & (xy <= config.map_size - rc)).all(axis=1)

@@ -167,9 +167,10 @@ class BatchedWorld:
 
     def load_scenario(self, world: int, scenario: Scenario) -> None:
         """Put world ``world`` at the start of ``scenario`` (used to replay identical scenarios across methods)."""
-        if (scenario.n_robots, scenario.n_obstacles, scenario.n_vortices) != (self.n_robots, self.n_obstacles, self.n_vortices):
+        counts = (scenario.n_robots, scenario.n_obstacles, scenario.n_vortices)
+        if counts != (self.n_robots, self.n_obstacles, self.n_vortices):
             raise ValueError(
-                f"scenario has (robots, obstacles, vortices) = {(scenario.n_robots, scenario.n_obstacles, scenario.n_vortices)}, "
+                f"scenario has (robots, obstacles, vortices) = {counts}, "
                 f"this world expects {(self.n_robots, self.n_obstacles, self.n_vortices)}"
             )
         w = world
@@ -311,7 +312,9 @@ class BatchedWorld:
         r = self.physics.robot_radius
         hit = np.zeros(acted.shape, dtype=bool)
         if self.n_obstacles:
-            gap = np.abs(self.obstacles[:, None, :] - self.positions[:, :, None]) - self.obstacle_radii[:, None, :] - r  # (W,R,O)
+            gap = (
+                np.abs(self.obstacles[:, None, :] - self.positions[:, :, None]) - self.obstacle_radii[:, None, :] - r
+            )  # (W,R,O)
             hit |= (gap <= 0).any(axis=-1)
         if self.n_robots > 1:
             dist = np.abs(self.positions[:, None, :] - self.positions[:, :, None])  # (W, R, R)
@@ -376,7 +379,7 @@ class BatchedWorld:
 
     def world_done(self) -> np.ndarray:
         """``(n_worlds,)`` True where no robot is active any more."""
-        return ~self.active.any(axis=1)
+        return np.logical_not(self.active.any(axis=1))
 
     def positions_xy(self, world: int) -> np.ndarray:
         """Robot positions ``(n_robots, 2)`` of one world."""

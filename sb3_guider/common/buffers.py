@@ -86,8 +86,14 @@ class MultiRobotReplayBuffer(_MaskedAddMixin, ReplayBuffer):
         if optimize_memory_usage:
             raise ValueError("MultiRobotReplayBuffer does not support optimize_memory_usage=True")
         # Rows are stored in one column (n_envs=1), so SB3's sampling and _get_samples work unchanged.
-        super().__init__(buffer_size, observation_space, action_space, device, n_envs=1,
-                         handle_timeout_termination=handle_timeout_termination)
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device,
+            n_envs=1,
+            handle_timeout_termination=handle_timeout_termination,
+        )
         del n_envs  # the slot count is read from each add() call, so a loaded buffer works with any VecEnv
 
     def add(
@@ -126,8 +132,14 @@ class MultiRobotDictReplayBuffer(_MaskedAddMixin, DictReplayBuffer):
     ) -> None:
         if optimize_memory_usage:
             raise ValueError("MultiRobotDictReplayBuffer does not support optimize_memory_usage=True")
-        super().__init__(buffer_size, observation_space, action_space, device, n_envs=1,
-                         handle_timeout_termination=handle_timeout_termination)
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device,
+            n_envs=1,
+            handle_timeout_termination=handle_timeout_termination,
+        )
         del n_envs  # the slot count is read from each add() call, so a loaded buffer works with any VecEnv
 
     def add(  # type: ignore[override]

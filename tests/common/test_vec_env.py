@@ -14,7 +14,9 @@ KEEP = 4
 
 
 def two_robot_venv(**kwargs):
-    venv = MultiRobotVecEnv("terrestrial", ScenarioConfig(n_robots=2, n_obstacles=0, n_vortices=0, min_start_goal=10), **kwargs)
+    venv = MultiRobotVecEnv(
+        "terrestrial", ScenarioConfig(n_robots=2, n_obstacles=0, n_vortices=0, min_start_goal=10), **kwargs
+    )
     venv.reset()
     # Robot 0 arrives in the first step; robot 1 drives away from its far goal.
     venv.world.load_scenario(0, make_scenario([[20, 20], [30, 30]], [[22.4, 20], [5, 5]], [0.0, math.pi / 4], [1.0, 0.0]))
@@ -51,7 +53,7 @@ def test_padding_slots_and_joint_steps():
     obs = venv.reset()
     assert venv.num_envs == 8 and venv.n_worlds == 2 and venv.n_used_slots == 6
     assert np.all(obs[6:] == 0)
-    obs, rewards, dones, infos = venv.step(np.zeros(8, dtype=int))
+    obs, _rewards, dones, infos = venv.step(np.zeros(8, dtype=int))
     assert not infos[6]["active"] and not dones[6:].any() and np.all(obs[6:] == 0)
     assert venv.joint_steps == 2
     assert venv.worlds_of([0, 3, 7]) == [0, 1, -1]
@@ -65,13 +67,13 @@ def test_seeding_is_reproducible_and_vecenv_seed_overrides():
 
     a = run(MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=3, seed=1))
     b = run(MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=3, seed=1))
-    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=False))
     c_env = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=3, seed=2)
     c_env.seed(1)
     d_env = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=3, seed=3)
     d_env.seed(1)
-    assert all(np.array_equal(x, y) for x, y in zip(run(c_env), run(d_env)))
-    assert not all(np.array_equal(x, y) for x, y in zip(a, run(c_env)))
+    assert all(np.array_equal(x, y) for x, y in zip(run(c_env), run(d_env), strict=False))
+    assert not all(np.array_equal(x, y) for x, y in zip(a, run(c_env), strict=False))
 
 
 def test_curriculum_stage_change_truncates_and_repacks():
@@ -85,8 +87,10 @@ def test_curriculum_stage_change_truncates_and_repacks():
     assert (venv.n_worlds, venv.n_robots, venv.world.n_obstacles, venv.world.n_vortices) == (4, 5, 4, 4)
     assert venv.n_used_slots == 20
     assert dones[np.flatnonzero(active_before)].all()
-    assert all(infos[s]["TimeLimit.truncated"] or infos[s]["collided"] or infos[s]["is_success"]
-               for s in np.flatnonzero(active_before))
+    assert all(
+        infos[s]["TimeLimit.truncated"] or infos[s]["collided"] or infos[s]["is_success"]
+        for s in np.flatnonzero(active_before)
+    )
     assert np.any(obs[:20] != 0, axis=1).all() and np.all(obs[20] == 0)
 
 
@@ -125,10 +129,19 @@ def test_make_from_gym_id():
 
 
 def test_stock_qrdqn_trains_on_the_vec_env_and_stores_only_real_transitions():
-    venv = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3, n_obstacles=4, n_vortices=2, min_start_goal=30),
-                            n_slots=8, max_steps=60, seed=0)
-    model = QRDQN("MlpPolicy", venv, replay_buffer_class=MultiRobotReplayBuffer, learning_starts=200, buffer_size=20_000,
-                  policy_kwargs={"n_quantiles": 8, "net_arch": [32]}, seed=0, device="cpu")
+    venv = MultiRobotVecEnv(
+        scenario=ScenarioConfig(n_robots=3, n_obstacles=4, n_vortices=2, min_start_goal=30), n_slots=8, max_steps=60, seed=0
+    )
+    model = QRDQN(
+        "MlpPolicy",
+        venv,
+        replay_buffer_class=MultiRobotReplayBuffer,
+        learning_starts=200,
+        buffer_size=20_000,
+        policy_kwargs={"n_quantiles": 8, "net_arch": [32]},
+        seed=0,
+        device="cpu",
+    )
     model.learn(1600)
     buffer = model.replay_buffer
     stored = buffer.pos if not buffer.full else buffer.buffer_size

@@ -30,8 +30,9 @@ def make_scenario(
     )
 
 
-def world_with(scenario: Scenario, physics: PhysicsConfig = MARITIME_PHYSICS, rewards: RewardConfig | None = None,
-               max_steps: int = 1000) -> BatchedWorld:
+def world_with(
+    scenario: Scenario, physics: PhysicsConfig = MARITIME_PHYSICS, rewards: RewardConfig | None = None, max_steps: int = 1000
+) -> BatchedWorld:
     config = ScenarioConfig(
         n_robots=scenario.n_robots, n_obstacles=scenario.n_obstacles, n_vortices=scenario.n_vortices, min_start_goal=0.0
     )

@@ -37,7 +37,7 @@ def test_goal_reward_deactivation_and_invisibility():
     assert not DEFAULT_SEEN(result.observations[0, 1])  # and vanished from robot 1's perception
 
 
-def DEFAULT_SEEN(obs) -> bool:  # noqa: N802
+def DEFAULT_SEEN(obs) -> bool:
     return bool(np.any(np.abs(obs[19:21]) >= 1e-3))
 
 
@@ -103,8 +103,8 @@ def random_rollout(seed: int, n_worlds: int, steps: int = 200):
 
 def test_same_seed_same_trajectories_bit_for_bit():
     a, b, c = random_rollout(7, 4), random_rollout(7, 4), random_rollout(8, 4)
-    assert all(np.array_equal(x[0], y[0]) and np.array_equal(x[1], y[1]) for x, y in zip(a, b))
-    assert not all(np.array_equal(x[0], y[0]) for x, y in zip(a, c))
+    assert all(np.array_equal(x[0], y[0]) and np.array_equal(x[1], y[1]) for x, y in zip(a, b, strict=False))
+    assert not all(np.array_equal(x[0], y[0]) for x, y in zip(a, c, strict=False))
 
 
 def test_batched_worlds_are_independent():

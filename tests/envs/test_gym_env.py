@@ -24,10 +24,10 @@ def test_terrestrial_has_no_currents_and_maritime_has():
 
 def test_episode_until_termination_with_team_reward():
     env = NavigationEnv("terrestrial", n_robots=3, n_obstacles=0, max_steps=40)
-    obs, info = env.reset(seed=3)
+    env.reset(seed=3)
     total, rng = 0.0, np.random.default_rng(0)
     for _ in range(40):
-        obs, reward, terminated, truncated, info = env.step(rng.integers(0, 9, size=3))
+        _obs, reward, terminated, truncated, info = env.step(rng.integers(0, 9, size=3))
         assert reward == pytest.approx(float(info["rewards"].sum()))
         total += reward
         if terminated or truncated:

@@ -38,8 +38,10 @@ def test_obstacles_sorted_by_clearance_padded_and_range_limited():
 def test_robot_slots_carry_ground_velocity_in_ego_frame_and_exclude_self():
     starts = [[20, 20], [20, 25], [26, 20], [20, 40]]  # 5 m ahead, 6 m right, 20 m (unseen)
     headings = [NORTH, 0.0, math.pi, 0.0]
-    world = world_with(make_scenario(starts, [[45, 45], [45, 5], [5, 45], [5, 5]], headings, [1.0, 2.0, 0.5, 1.0]),
-                       physics=TERRESTRIAL_PHYSICS)
+    world = world_with(
+        make_scenario(starts, [[45, 45], [45, 5], [5, 45], [5, 5]], headings, [1.0, 2.0, 0.5, 1.0]),
+        physics=TERRESTRIAL_PHYSICS,
+    )
     parts = DEFAULT_LAYOUT.split(world.observe()[0, 0])
     # robot 1 moves east at 2 m/s (= right of a north-facing robot), robot 2 west at 0.5 m/s
     np.testing.assert_allclose(parts["robots"][0], [5, 0, 0, -2], atol=1e-5)
@@ -48,8 +50,10 @@ def test_robot_slots_carry_ground_velocity_in_ego_frame_and_exclude_self():
 
 
 def test_situation_view_and_vectorised_clearance():
-    world = world_with(make_scenario([[20, 20], [20, 25]], [[45, 45], [5, 5]], [NORTH, 0.0], [1.0, 0.0], obstacles=[[23, 20]]),
-                       physics=TERRESTRIAL_PHYSICS)
+    world = world_with(
+        make_scenario([[20, 20], [20, 25]], [[45, 45], [5, 5]], [NORTH, 0.0], [1.0, 0.0], obstacles=[[23, 20]]),
+        physics=TERRESTRIAL_PHYSICS,
+    )
     obs = world.observe()[0]
     s = decode_situation(obs[0])
     assert s.goal_distance == pytest.approx(math.hypot(25, 25), rel=1e-6)

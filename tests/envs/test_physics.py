@@ -11,7 +11,9 @@ KEEP, TURN_LEFT, TURN_RIGHT, ACCELERATE = 4, 5, 3, 7
 
 
 def one_vortex_world(clockwise: bool):
-    scenario = make_scenario([[40, 40]], [[45, 45]], [0.0], [0.0], vortices=[[25, 25]], edge_speeds=[6.0], clockwise=[clockwise])
+    scenario = make_scenario(
+        [[40, 40]], [[45, 45]], [0.0], [0.0], vortices=[[25, 25]], edge_speeds=[6.0], clockwise=[clockwise]
+    )
     return world_with(scenario)
 
 
@@ -28,14 +30,17 @@ def test_vortex_direction_and_superposition():
     # East of the core, counter-clockwise flow points north, clockwise flow south.
     np.testing.assert_allclose(ccw, [0.0, 0.6], atol=1e-12)
     np.testing.assert_allclose(cw, [0.0, -0.6], atol=1e-12)
-    two = make_scenario([[40, 40]], [[45, 45]], [0.0], [0.0], vortices=[[25, 25], [25, 35]], edge_speeds=[6.0, 8.0],
-                        clockwise=[False, True])
+    two = make_scenario(
+        [[40, 40]], [[45, 45]], [0.0], [0.0], vortices=[[25, 25], [25, 35]], edge_speeds=[6.0, 8.0], clockwise=[False, True]
+    )
     point = np.array([[27.0, 30.0]])
     both = world_with(two).current_at(0, point)[0]
-    first = world_with(make_scenario([[40, 40]], [[45, 45]], [0.0], [0.0], vortices=[[25, 25]], edge_speeds=[6.0],
-                                     clockwise=[False])).current_at(0, point)[0]
-    second = world_with(make_scenario([[40, 40]], [[45, 45]], [0.0], [0.0], vortices=[[25, 35]], edge_speeds=[8.0],
-                                      clockwise=[True])).current_at(0, point)[0]
+    first = world_with(
+        make_scenario([[40, 40]], [[45, 45]], [0.0], [0.0], vortices=[[25, 25]], edge_speeds=[6.0], clockwise=[False])
+    ).current_at(0, point)[0]
+    second = world_with(
+        make_scenario([[40, 40]], [[45, 45]], [0.0], [0.0], vortices=[[25, 35]], edge_speeds=[8.0], clockwise=[True])
+    ).current_at(0, point)[0]
     np.testing.assert_allclose(both, first + second, atol=1e-12)
 
 

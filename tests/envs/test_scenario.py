@@ -146,7 +146,10 @@ def test_vortices_in_a_world_without_currents_are_rejected():
 def test_paper_curriculum_follows_table_1():
     curriculum = paper_curriculum()
     assert [s.start_step for s in curriculum.stages] == [0, 500_000, 1_000_000]
-    rows = [(s.scenario.n_robots, s.scenario.n_obstacles, s.scenario.n_vortices, s.scenario.min_start_goal) for s in curriculum.stages]
+    rows = [
+        (s.scenario.n_robots, s.scenario.n_obstacles, s.scenario.n_vortices, s.scenario.min_start_goal)
+        for s in curriculum.stages
+    ]
     assert rows == [(3, 2, 2, 30.0), (5, 4, 4, 35.0), (7, 6, 6, 40.0)]
     assert curriculum.scenario_at(499_999).n_robots == 3
     assert curriculum.scenario_at(500_000).n_robots == 5

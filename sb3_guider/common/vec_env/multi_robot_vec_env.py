@@ -160,7 +160,9 @@ class MultiRobotVecEnv(VecEnv):
         self.slot_world = np.full(self._n_slots, -1)
         self.slot_world[: self.n_used_slots] = np.repeat(np.arange(n_worlds), n_robots)
         self._handles = [
-            WorldHandle(self, int(s // n_robots), int(s % n_robots)) if s < self.n_used_slots else WorldHandle(self, None, None)
+            WorldHandle(self, int(s // n_robots), int(s % n_robots))
+            if s < self.n_used_slots
+            else WorldHandle(self, None, None)
             for s in range(self._n_slots)
         ]
 
@@ -292,7 +294,9 @@ class MultiRobotVecEnv(VecEnv):
             raise ValueError("MultiRobotVecEnv attributes are shared by all slots; set them without indices")
         setattr(self, attr_name, value)
 
-    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any) -> list[Any]:
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
+    ) -> list[Any]:
         """Call a world-level method once per world and broadcast the result to that world's slots."""
         results: dict[int | None, Any] = {}
         out = []
