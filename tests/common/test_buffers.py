@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from sb3_guider import MultiRobotDictReplayBuffer, MultiRobotReplayBuffer
+
+OBS = spaces.Box(-np.inf, np.inf, (3,), np.float32)
+ACT = spaces.Discrete(9)
+
+
+def add_step(buffer, step: int, active: list[bool], truncated: list[bool] | None = None):
+    n = len(active)
+    obs = np.array([[step, slot, 0] for slot in range(n)], dtype=np.float32)
+    next_obs = obs + np.array([0, 0, 1], dtype=np.float32)
+    infos = [{"active": a, "TimeLimit.truncated": (truncated or [False] * n)[i]} for i, a in enumerate(active)]
+    buffer.add(obs, next_obs, np.arange(n), np.full(n, float(step)), np.zeros(n), infos)
+
+
+def test_only_active_slots_are_stored_in_order():
+    buffer = MultiRobotReplayBuffer(100, OBS, ACT, device="cpu", n_envs=4)
+    add_step(buffer, 0, [True, False, True, False])
+    add_step(buffer, 1, [False, False, False, False])
+    add_step(buffer, 2, [True, True, True, True], truncated=[False, True, False, False])
+    assert buffer.pos == 6 and not buffer.full and buffer.size() == 6
+    np.testing.assert_array_equal(buffer.observations[:6, 0, :2], [[0, 0], [0, 2], [2, 0], [2, 1], [2, 2], [2, 3]])
+    np.testing.assert_array_equal(buffer.actions[:6, 0, 0], [0, 2, 0, 1, 2, 3])
+    np.testing.assert_array_equal(buffer.timeouts[:6, 0], [0, 0, 0, 1, 0, 0])
+
+
+def test_wraps_around_and_samples_only_stored_transitions():
+    buffer = MultiRobotReplayBuffer(10, OBS, ACT, device="cpu", n_envs=4)
+    for step in range(6):
+        add_step(buffer, step, [True, step % 2 == 0, True, False])  # 3 or 2 rows per step, 15 in all
+    assert buffer.full and buffer.pos == 5
+    stored_steps = set(buffer.observations[:, 0, 0].astype(int).tolist())
+    assert stored_steps == {2, 3, 4, 5}  # the oldest were overwritten
+    np.random.seed(0)  # noqa: NPY002  (SB3 buffers sample from the legacy global generator)
+    batch = buffer.sample(256)
+    assert isinstance(batch.observations, th.Tensor) and batch.observations.shape == (256, 3)
+    slots = batch.observations[:, 1].numpy().astype(int)
+    assert 3 not in slots  # the never-active slot is never sampled
+    np.testing.assert_array_equal(batch.next_observations[:, 2].numpy(), np.ones(256))
+    np.testing.assert_array_equal(batch.rewards[:, 0].numpy(), batch.observations[:, 0].numpy())
+
+
+def test_slot_count_comes_from_each_step():
+    buffer = MultiRobotReplayBuffer(50, OBS, ACT, device="cpu", n_envs=4)
+    add_step(buffer, 0, [True] * 4)
+    add_step(buffer, 1, [True] * 7)  # e.g. loaded onto a VecEnv with more slots
+    assert buffer.pos == 11
+
+
+def test_rejects_bad_settings():
+    with pytest.raises(ValueError, match="optimize_memory_usage"):
+        MultiRobotReplayBuffer(10, OBS, ACT, optimize_memory_usage=True, handle_timeout_termination=False)
+    buffer = MultiRobotReplayBuffer(3, OBS, ACT, device="cpu", n_envs=4)
+    with pytest.raises(ValueError, match="buffer_size"):
+        add_step(buffer, 0, [True] * 4)
+
+
+def test_dict_variant():
+    space = spaces.Dict({"ego": spaces.Box(-1, 1, (2,), np.float32), "flag": spaces.Box(0, 1, (1,), np.float32)})
+    buffer = MultiRobotDictReplayBuffer(20, space, ACT, device="cpu", n_envs=3)
+    obs = {"ego": np.arange(6, dtype=np.float32).reshape(3, 2), "flag": np.ones((3, 1), dtype=np.float32)}
+    infos = [{"active": True}, {"active": False}, {"active": True}]
+    buffer.add(obs, obs, np.array([1, 2, 3]), np.zeros(3), np.zeros(3), infos)
+    assert buffer.pos == 2
+    np.testing.assert_array_equal(buffer.observations["ego"][:2, 0], [[0, 1], [4, 5]])
+    np.testing.assert_array_equal(buffer.actions[:2, 0, 0], [1, 3])
+    assert buffer.sample(4).observations["ego"].shape == (4, 2)
