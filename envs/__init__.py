@@ -1,4 +1,11 @@
-"""guider_envs: the Maritime and Terrestrial multi-robot navigation simulators of GUIDER (numpy only)."""
+"""guider_envs: the Maritime and Terrestrial multi-robot navigation simulators of GUIDER.
+
+The engine (config, scenarios, world, observation, curriculum) needs numpy only. The API facades load on first use:
+``NavigationEnv`` (gymnasium) and ``MultiRobotParallelEnv`` (PettingZoo); rendering needs matplotlib. The gymnasium
+ids ``guider/Maritime-v0`` and ``guider/Terrestrial-v0`` are registered at import when gymnasium is installed.
+"""
+
+from typing import Any
 
 from guider_envs.config import (
     MARITIME_PHYSICS,
@@ -13,9 +20,7 @@ from guider_envs.config import (
     reward_preset,
 )
 from guider_envs.curriculum import Curriculum, CurriculumStage, paper_curriculum, reference_curriculum
-from guider_envs.navigation_env import NavigationEnv
 from guider_envs.observation import DEFAULT_LAYOUT, ObservationLayout, Situation, decode_situation, min_clearance
-from guider_envs.parallel_env import MultiRobotParallelEnv
 from guider_envs.scenario import Scenario, ScenarioError, generate_scenario
 from guider_envs.world import N_ACTIONS, BatchedWorld, StepResult
 
@@ -50,4 +55,20 @@ __all__ = [
     "resolve_world",
     "reward_preset",
 ]
-import guider_envs.registration  # noqa: F401  (registers the gymnasium ids)
+_LAZY = {"NavigationEnv": "guider_envs.navigation_env", "MultiRobotParallelEnv": "guider_envs.parallel_env"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'guider_envs' has no attribute {name!r}")
+
+
+try:
+    import gymnasium  # noqa: F401
+except ImportError:  # the numpy-only engine still works
+    pass
+else:
+    import guider_envs.registration  # noqa: F401  (registers the gymnasium ids)
