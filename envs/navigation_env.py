@@ -23,11 +23,10 @@ import numpy as np
 from gymnasium import spaces
 
 from guider_envs.config import PhysicsConfig, RewardConfig, ScenarioConfig, resolve_world
-from guider_envs.scenario import Scenario
-from guider_envs.world import N_ACTIONS, BatchedWorld
+from guider_envs.world import N_ACTIONS, BatchedWorld, WorldConfigViews
 
 
-class NavigationEnv(gym.Env):
+class NavigationEnv(WorldConfigViews, gym.Env):
     """
     One multi-robot navigation world with a joint action and observation.
 
@@ -81,34 +80,10 @@ class NavigationEnv(gym.Env):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n, size), dtype=np.float32)
         self.action_space = spaces.MultiDiscrete([N_ACTIONS] * n)
 
-    @property
-    def scenario_config(self) -> ScenarioConfig:
-        return self.world.scenario_config
-
-    @property
-    def physics(self) -> PhysicsConfig:
-        return self.world.physics
-
-    @property
-    def rewards(self) -> RewardConfig:
-        return self.world.rewards
-
-    @property
-    def max_steps(self) -> int:
-        return self.world.max_steps
-
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode; ``options={"scenario": Scenario}`` replays an explicit scenario."""
         super().reset(seed=seed)
-        if seed is not None:
-            self.world.seed(seed)
-        scenario = (options or {}).get("scenario")
-        if scenario is not None:
-            if not isinstance(scenario, Scenario):
-                raise ValueError(f"options['scenario'] must be a guider_envs.Scenario, got {type(scenario).__name__}")
-            self.world.load_scenario(0, scenario)
-        else:
-            self.world.reset_worlds([0])
+        self.world.start_episode(0, seed, options)
         return self.world.observe()[0], {"active": self.world.active[0].copy()}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:

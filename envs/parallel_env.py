@@ -25,15 +25,14 @@ from gymnasium import logger, spaces
 from pettingzoo import ParallelEnv
 
 from guider_envs.config import PhysicsConfig, RewardConfig, ScenarioConfig, resolve_world
-from guider_envs.scenario import Scenario
-from guider_envs.world import N_ACTIONS, BatchedWorld
+from guider_envs.world import N_ACTIONS, BatchedWorld, WorldConfigViews
 
 #: The action that leaves speed and heading command unchanged (zero acceleration, zero turn); given to agents
 #: that are live but got no action.
 KEEP_ACTION = 4
 
 
-class MultiRobotParallelEnv(ParallelEnv[str, np.ndarray, int]):
+class MultiRobotParallelEnv(WorldConfigViews, ParallelEnv[str, np.ndarray, int]):
     """
     One multi-robot navigation world as a PettingZoo parallel environment.
 
@@ -88,28 +87,6 @@ class MultiRobotParallelEnv(ParallelEnv[str, np.ndarray, int]):
         state_size = 8 * n_robots + 3 * scenario.n_obstacles + 3 * scenario.n_vortices
         self.state_space = spaces.Box(-np.inf, np.inf, shape=(state_size,), dtype=np.float32)
 
-    # ------------------------------------------------------------------ configuration views
-
-    @property
-    def scenario_config(self) -> ScenarioConfig:
-        """The scenario request of the underlying world."""
-        return self.world.scenario_config
-
-    @property
-    def physics(self) -> PhysicsConfig:
-        """The physics of the underlying world."""
-        return self.world.physics
-
-    @property
-    def rewards(self) -> RewardConfig:
-        """The reward terms of the underlying world."""
-        return self.world.rewards
-
-    @property
-    def max_steps(self) -> int:
-        """Decision steps before truncation."""
-        return self.world.max_steps
-
     def observation_space(self, agent: str) -> spaces.Space[Any]:
         """
         The observation space of ``agent`` (the same object every call).
@@ -153,17 +130,7 @@ class MultiRobotParallelEnv(ParallelEnv[str, np.ndarray, int]):
         :param options: ``{"scenario": Scenario}`` replays an explicit scenario; other keys are ignored.
         :return: Observations and infos of every agent.
         """
-        if options is not None and not isinstance(options, Mapping):
-            raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
-        scenario = (options or {}).get("scenario")
-        if scenario is not None and not isinstance(scenario, Scenario):
-            raise ValueError(f"options['scenario'] must be a guider_envs.Scenario, got {type(scenario).__name__}")
-        if seed is not None:
-            self.world.seed(seed)
-        if scenario is not None:
-            self.world.load_scenario(0, scenario)
-        else:
-            self.world.reset_worlds([0])
+        self.world.start_episode(0, seed, options)
         self.agents = self.possible_agents[:]
         obs = self.world.observe()[0]
         indices = np.arange(len(self.possible_agents))

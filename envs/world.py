@@ -19,8 +19,9 @@ is deactivated: it stops, vanishes from the others' perception and collision che
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -164,6 +165,23 @@ class BatchedWorld:
         for k, w in enumerate(indices):
             rng = self._rngs[w] if seeds is None else np.random.default_rng(seeds[k])
             self.load_scenario(w, generate_scenario(self.scenario_config, self.physics, rng))
+
+    def start_episode(self, world: int, seed: int | None = None, options: Mapping[str, Any] | None = None) -> None:
+        """
+        Start an episode in one world for an env facade's ``reset(seed, options)``: re-seed its stream if ``seed`` is
+        given, then load ``options["scenario"]`` if present, else draw the next scenario (other option keys are ignored).
+        """
+        if options is not None and not isinstance(options, Mapping):
+            raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
+        scenario = (options or {}).get("scenario")
+        if scenario is not None and not isinstance(scenario, Scenario):
+            raise ValueError(f"options['scenario'] must be a guider_envs.Scenario, got {type(scenario).__name__}")
+        if seed is not None:
+            self._rngs[world] = np.random.default_rng(np.random.SeedSequence(seed).spawn(self.n_worlds)[world])
+        if scenario is not None:
+            self.load_scenario(world, scenario)
+        else:
+            self.reset_worlds([world])
 
     def load_scenario(self, world: int, scenario: Scenario) -> None:
         """Put world ``world`` at the start of ``scenario`` (used to replay identical scenarios across methods)."""
@@ -395,3 +413,29 @@ class BatchedWorld:
             raise RuntimeError("this world was built with record_trajectories=False")
         z = self.trajectories[world, : min(int(self.steps[world]), self.max_steps) + 1]
         return np.stack([z.real, z.imag], axis=-1)
+
+
+class WorldConfigViews:
+    """Read-only views of the configuration of ``self.world``, shared by the env facades."""
+
+    world: BatchedWorld
+
+    @property
+    def scenario_config(self) -> ScenarioConfig:
+        """The scenario request of the underlying world."""
+        return self.world.scenario_config
+
+    @property
+    def physics(self) -> PhysicsConfig:
+        """The physics of the underlying world."""
+        return self.world.physics
+
+    @property
+    def rewards(self) -> RewardConfig:
+        """The reward terms of the underlying world."""
+        return self.world.rewards
+
+    @property
+    def max_steps(self) -> int:
+        """Decision steps before truncation."""
+        return self.world.max_steps

@@ -26,7 +26,10 @@ def _active_mask(infos: list[dict[str, Any]]) -> np.ndarray:
 
 
 class _MaskedAddMixin:
-    """Shared ``add()``: keep the rows of active slots and write them at consecutive positions (wrapping)."""
+    """
+    Shared by both buffers: one storage column, and ``add()`` keeps only the rows of active slots (written at
+    consecutive positions, wrapping).
+    """
 
     buffer_size: int
     pos: int
@@ -37,6 +40,29 @@ class _MaskedAddMixin:
     dones: np.ndarray
     timeouts: np.ndarray
     action_dim: int
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: Any = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+    ) -> None:
+        if optimize_memory_usage:
+            raise ValueError(f"{type(self).__name__} does not support optimize_memory_usage=True")
+        # Rows are stored in one column (n_envs=1), so SB3's sampling and _get_samples work unchanged. The slot
+        # count is read from each add() call, so a loaded buffer works with a VecEnv of any size.
+        super().__init__(  # type: ignore[call-arg]
+            buffer_size,
+            observation_space,
+            action_space,
+            device,
+            n_envs=1,
+            handle_timeout_termination=handle_timeout_termination,
+        )
 
     def _write_rows(self, n_rows: int) -> np.ndarray:
         """Reserve ``n_rows`` positions and return their indices; advance ``pos`` and ``full``."""
@@ -73,29 +99,6 @@ class MultiRobotReplayBuffer(_MaskedAddMixin, ReplayBuffer):
     :param handle_timeout_termination: Bootstrap through ``TimeLimit.truncated`` endings
     """
 
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Space,
-        action_space: spaces.Space,
-        device: Any = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-    ) -> None:
-        if optimize_memory_usage:
-            raise ValueError("MultiRobotReplayBuffer does not support optimize_memory_usage=True")
-        # Rows are stored in one column (n_envs=1), so SB3's sampling and _get_samples work unchanged.
-        super().__init__(
-            buffer_size,
-            observation_space,
-            action_space,
-            device,
-            n_envs=1,
-            handle_timeout_termination=handle_timeout_termination,
-        )
-        del n_envs  # the slot count is read from each add() call, so a loaded buffer works with any VecEnv
-
     def add(
         self,
         obs: np.ndarray,
@@ -119,28 +122,6 @@ class MultiRobotReplayBuffer(_MaskedAddMixin, ReplayBuffer):
 
 class MultiRobotDictReplayBuffer(_MaskedAddMixin, DictReplayBuffer):
     """The :class:`MultiRobotReplayBuffer` counterpart for ``Dict`` observation spaces."""
-
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Dict,
-        action_space: spaces.Space,
-        device: Any = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-    ) -> None:
-        if optimize_memory_usage:
-            raise ValueError("MultiRobotDictReplayBuffer does not support optimize_memory_usage=True")
-        super().__init__(
-            buffer_size,
-            observation_space,
-            action_space,
-            device,
-            n_envs=1,
-            handle_timeout_termination=handle_timeout_termination,
-        )
-        del n_envs  # the slot count is read from each add() call, so a loaded buffer works with any VecEnv
 
     def add(  # type: ignore[override]
         self,

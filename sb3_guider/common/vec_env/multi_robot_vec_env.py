@@ -40,12 +40,12 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 from guider_envs import BatchedWorld, Curriculum, PhysicsConfig, RewardConfig, ScenarioConfig
 from guider_envs.config import resolve_world
 from guider_envs.navigation_env import NavigationEnv
-from guider_envs.world import N_ACTIONS
+from guider_envs.world import N_ACTIONS, WorldConfigViews
 
 KEEP_ACTION = 4  # no acceleration, no turn: what padding and finished slots "do"
 
 
-class WorldHandle:
+class WorldHandle(WorldConfigViews):
     """What ``get_attr``/``env_method`` reach for one slot: the world that slot belongs to."""
 
     def __init__(self, vec_env: MultiRobotVecEnv, world_index: int | None, robot_index: int | None) -> None:
@@ -58,20 +58,8 @@ class WorldHandle:
         return self._vec_env.render_mode
 
     @property
-    def scenario_config(self) -> ScenarioConfig:
-        return self._vec_env.world.scenario_config
-
-    @property
-    def physics(self) -> PhysicsConfig:
-        return self._vec_env.world.physics
-
-    @property
-    def rewards(self) -> RewardConfig:
-        return self._vec_env.world.rewards
-
-    @property
-    def max_steps(self) -> int:
-        return self._vec_env.world.max_steps
+    def world(self) -> BatchedWorld:
+        return self._vec_env.world
 
     @property
     def scenario(self) -> Any:
