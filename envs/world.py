@@ -304,8 +304,6 @@ class BatchedWorld:
         self.reached |= reached
         self.collided |= collided
         self.active = acted & ~(terminated | truncated)
-        self.speeds = np.where(self.active, self.speeds, 0.0)
-        self.yaw_rates = np.where(self.active, self.yaw_rates, 0.0)
         self.currents = self._current(self.positions)
         self.ground_velocities = self.speeds * self.headings + self.currents
         # Robots that finish in this step still see and are seen in this step's observation (their terminal one);

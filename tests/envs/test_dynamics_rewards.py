@@ -125,3 +125,12 @@ def test_reward_config_defaults_are_the_papers():
     assert RewardConfig() == PAPER
     with pytest.raises(ValueError, match="Unknown reward preset"):
         reward_preset("nope")
+
+
+def test_terminal_observation_keeps_the_final_velocity():
+    # Arrives at full speed: its terminal observation still shows the speed it arrived with, then it stops.
+    world = world_with(make_scenario([[20, 20]], [[22.4, 20]], [0.0], [1.0]), physics=TERRESTRIAL_PHYSICS)
+    result = world.step(np.array([[KEEP]]))
+    assert result.terminated[0, 0]
+    np.testing.assert_allclose(result.observations[0, 0, 2:4], [1.0, 0.0], atol=1e-6)
+    assert world.speeds[0, 0] == 0.0 and world.ground_velocities[0, 0] == 0
