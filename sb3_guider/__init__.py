@@ -1,14 +1,18 @@
 """sb3_guider: GUIDER for Stable-Baselines3 (knowledge-guided distributional RL for multi-robot navigation)."""
 
 import guider_envs.registration  # noqa: F401  (registers the gymnasium ids)
+from sb3_guider.baselines import BaselineController, IAPFController, RVOController
 from sb3_guider.common.buffers import MultiRobotDictReplayBuffer, MultiRobotReplayBuffer
 from sb3_guider.common.vec_env import MultiRobotVecEnv, make_multi_robot_vec_env
 from sb3_guider.version import __version__
 
 __all__ = [
+    "BaselineController",
+    "IAPFController",
     "MultiRobotDictReplayBuffer",
     "MultiRobotReplayBuffer",
     "MultiRobotVecEnv",
+    "RVOController",
     "__version__",
     "make_multi_robot_vec_env",
 ]
