@@ -1,0 +1,654 @@
+"""Policies for IQN: an implicit quantile network ``Z(s, τ)`` evaluated at explicit fractions, with CVaR acting."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import (
+    BaseFeaturesExtractor,
+    CombinedExtractor,
+    FlattenExtractor,
+    NatureCNN,
+    create_mlp,
+)
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_guider.common.risk import RiskAdapter, RiskDistortion, check_alpha
+
+
+def _check_positive_int(name: str, value: int) -> None:
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def _batch_size(obs: PyTorchObs) -> int:
+    """Number of rows of a (possibly dict) observation batch."""
+    if isinstance(obs, dict):
+        return int(next(iter(obs.values())).shape[0])
+    return int(obs.shape[0])
+
+
+def midpoint_fractions(batch_size: int, n_tau: int, device: th.device | str = "cpu") -> th.Tensor:
+    """
+    The fixed, sorted fraction grid ``u_k = (k + 0.5) / n_tau`` used for deterministic (reproducible) acting.
+
+    :param batch_size: Number of rows
+    :param n_tau: Number of fractions per row
+    :param device: PyTorch device
+    :return: Fractions, shape ``(batch_size, n_tau)``
+    """
+    grid = (th.arange(n_tau, device=device, dtype=th.float32) + 0.5) / n_tau
+    return grid.unsqueeze(0).expand(batch_size, n_tau)
+
+
+def quantile_uncertainty(quantiles: th.Tensor, taus: th.Tensor | None = None, tail_fraction: float = 0.1) -> th.Tensor:
+    """
+    Uncertainty ``U(s)`` of GUIDER (Eq. 2): the largest gap, over actions, between the mean of the top ``m`` and the
+    mean of the bottom ``m`` quantiles, with ``m = floor(tail_fraction * n_tau)``.
+
+    :param quantiles: Quantiles, shape ``(batch_size, n_tau, n_actions)``
+    :param taus: Their fractions ``(batch_size, n_tau)``; if given the quantiles are ordered by fraction first,
+        otherwise they must already be in increasing fraction order
+    :param tail_fraction: Share of the fractions in each tail
+    :return: One value per sample, shape ``(batch_size,)``
+    """
+    if quantiles.ndim != 3:
+        raise ValueError(f"quantiles must have shape (batch_size, n_tau, n_actions), got {tuple(quantiles.shape)}")
+    n_tau = quantiles.shape[1]
+    n_tail = math.floor(tail_fraction * n_tau + 1e-9)
+    if n_tail < 1:
+        raise ValueError(f"tail_fraction={tail_fraction} of n_tau={n_tau} fractions leaves no quantile in the tails")
+    if taus is not None:
+        order = taus.argsort(dim=1)  # (batch_size, n_tau)
+        quantiles = quantiles.gather(1, order.unsqueeze(-1).expand_as(quantiles))
+    upper = quantiles[:, -n_tail:].mean(dim=1)  # (batch_size, n_actions)
+    lower = quantiles[:, :n_tail].mean(dim=1)  # (batch_size, n_actions)
+    return (upper - lower).max(dim=1).values
+
+
+class MultiRobotExtractor(BaseFeaturesExtractor):
+    """
+    Lin et al.'s state encoder for the 39-D robot observation: three entity encoders, each Linear + activation,
+    for the ego part (goal and own velocity, 4), the static obstacles (5 x [x, y, r] = 15) and the other robots
+    (5 x [x, y, vx, vy] = 20), concatenated (32 + 120 + 160 = 312 features by default).
+
+    :param observation_space: A flat ``Box`` of size ``ego_size + static_size + dynamic_size``
+    :param ego_size: Leading entries of the ego part
+    :param static_size: Entries of the static obstacles
+    :param dynamic_size: Entries of the other robots
+    :param ego_dim: Output width of the ego encoder
+    :param static_dim: Output width of the static encoder
+    :param dynamic_dim: Output width of the dynamic encoder
+    :param activation_fn: Activation after each encoder
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        ego_size: int = 4,
+        static_size: int = 15,
+        dynamic_size: int = 20,
+        ego_dim: int = 32,
+        static_dim: int = 120,
+        dynamic_dim: int = 160,
+        activation_fn: type[nn.Module] = nn.ReLU,
+    ) -> None:
+        obs_size = int(np.prod(observation_space.shape))
+        if obs_size != ego_size + static_size + dynamic_size:
+            raise ValueError(
+                f"MultiRobotExtractor expects {ego_size}+{static_size}+{dynamic_size} observation entries, got {obs_size}"
+            )
+        super().__init__(observation_space, ego_dim + static_dim + dynamic_dim)
+        self.sizes = (ego_size, static_size, dynamic_size)
+        self.ego_encoder = nn.Sequential(nn.Linear(ego_size, ego_dim), activation_fn())
+        self.static_encoder = nn.Sequential(nn.Linear(static_size, static_dim), activation_fn())
+        self.dynamic_encoder = nn.Sequential(nn.Linear(dynamic_size, dynamic_dim), activation_fn())
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        ego, static, dynamic = th.flatten(observations, start_dim=1).split(self.sizes, dim=1)
+        # (batch_size, ego_dim + static_dim + dynamic_dim)
+        return th.cat([self.ego_encoder(ego), self.static_encoder(static), self.dynamic_encoder(dynamic)], dim=1)
+
+
+class ImplicitQuantileNetwork(BasePolicy):
+    """
+    Implicit quantile network for IQN: ``Z(s, τ)`` for explicitly given fractions ``τ``.
+
+    ``ψ(s) = torso(features(s))`` (width ``D``), ``φ(τ) = activation(Linear(cos(π i τ), i = 0..n_cos-1))`` (width ``D``),
+    ``Z(s, τ) = head(ψ(s) ⊙ φ(τ))``.
+
+    :param observation_space: Observation space
+    :param action_space: Action space
+    :param features_extractor: Features extractor
+    :param features_dim: Number of features
+    :param net_arch: Hidden layers of the head, after the Hadamard product
+    :param torso_arch: Hidden layers between the features and the Hadamard product (empty: the features are ``ψ(s)``)
+    :param n_cos: Number of cosine features of the fraction embedding
+    :param n_tau_act: Number of fractions of the risk-neutral ``_predict``
+    :param activation_fn: Activation function
+    :param normalize_images: Whether to normalize images or not, dividing by 255.0 (True by default)
+    """
+
+    action_space: spaces.Discrete
+    cos_frequencies: th.Tensor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        net_arch: list[int] | None = None,
+        torso_arch: list[int] | None = None,
+        n_cos: int = 64,
+        n_tau_act: int = 32,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        normalize_images: bool = True,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor=features_extractor,
+            normalize_images=normalize_images,
+        )
+        _check_positive_int("n_cos", n_cos)
+        _check_positive_int("n_tau_act", n_tau_act)
+        if net_arch is None:
+            net_arch = [64]
+        if torso_arch is None:
+            torso_arch = [64]
+
+        self.net_arch = net_arch
+        self.torso_arch = torso_arch
+        self.activation_fn = activation_fn
+        self.features_dim = features_dim
+        self.n_cos = n_cos
+        self.n_tau_act = n_tau_act
+        self.embedding_dim = torso_arch[-1] if len(torso_arch) > 0 else features_dim
+        action_dim = int(self.action_space.n)  # number of actions
+
+        self.torso = nn.Sequential(*create_mlp(features_dim, -1, torso_arch, activation_fn))
+        self.tau_embedding = nn.Sequential(nn.Linear(n_cos, self.embedding_dim), activation_fn())
+        self.head = nn.Sequential(*create_mlp(self.embedding_dim, action_dim, net_arch, activation_fn))
+        # π·i for i = 0..n_cos-1 (i starts at 0, as in Dabney et al. and Lin et al.)
+        self.register_buffer("cos_frequencies", th.arange(n_cos, dtype=th.float32) * math.pi, persistent=False)
+
+    def embed_taus(self, taus: th.Tensor) -> th.Tensor:
+        """
+        :param taus: Fractions, shape ``(batch_size, n_tau)``
+        :return: The fraction embedding ``φ(τ)``, shape ``(batch_size, n_tau, embedding_dim)``
+        """
+        cos = th.cos(taus.unsqueeze(-1) * self.cos_frequencies)  # (batch_size, n_tau, n_cos)
+        return self.tau_embedding(cos)
+
+    def forward(self, obs: PyTorchObs, taus: th.Tensor) -> th.Tensor:
+        """
+        Predict the quantiles at the given fractions.
+
+        :param obs: Observation, batch of ``batch_size``
+        :param taus: Fractions in ``[0, 1]``, shape ``(batch_size, n_tau)`` (or ``(1, n_tau)``, shared by all rows)
+        :return: The quantiles of every action, shape ``(batch_size, n_tau, n_actions)``
+        """
+        state_embedding = self.torso(self.extract_features(obs, self.features_extractor))  # (batch_size, embedding_dim)
+        if taus.ndim != 2 or taus.shape[0] not in (1, state_embedding.shape[0]):
+            raise ValueError(
+                f"taus must have shape ({state_embedding.shape[0]}, n_tau) or (1, n_tau), got {tuple(taus.shape)}"
+            )
+        tau_embedding = self.embed_taus(taus.to(state_embedding.dtype))  # (batch_size, n_tau, embedding_dim)
+        hidden = state_embedding.unsqueeze(1) * tau_embedding  # (batch_size, n_tau, embedding_dim)
+        return self.head(hidden)  # (batch_size, n_tau, n_actions)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
+        # Risk-neutral greedy action on the midpoint grid
+        taus = midpoint_fractions(_batch_size(observation), self.n_tau_act, self.device)
+        q_values = self(observation, taus).mean(dim=1)  # (batch_size, n_actions)
+        return q_values.argmax(dim=1).reshape(-1)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                net_arch=self.net_arch,
+                torso_arch=self.torso_arch,
+                features_dim=self.features_dim,
+                n_cos=self.n_cos,
+                n_tau_act=self.n_tau_act,
+                activation_fn=self.activation_fn,
+                features_extractor=self.features_extractor,
+            )
+        )
+        return data
+
+
+def _default_arch(features_extractor_class: type[BaseFeaturesExtractor]) -> tuple[list[int], list[int]]:
+    """Default ``(torso_arch, net_arch)`` for a features extractor."""
+    if issubclass(features_extractor_class, MultiRobotExtractor):
+        return [], [156, 156]
+    if issubclass(features_extractor_class, NatureCNN):
+        return [], [512]
+    return [64], [64]
+
+
+class IQNPolicy(BasePolicy):
+    """
+    Policy class with implicit quantile and target networks for IQN, acting on a distorted expectation.
+
+    Acting: ``K = n_tau_act`` base fractions ``u_k`` (``u_k ~ U(0, 1)``, or the midpoint grid ``(k + 0.5) / K`` when
+    ``deterministic=True``) are mapped to ``τ_k = α·u_k`` (CVaR_α, one ``α`` per sample) or to ``risk_distortion(u_k)``
+    when a distortion is set; the action is ``argmax_a mean_k Z(s, τ_k)[a]``. A :class:`~sb3_guider.common.risk.RiskAdapter`
+    in ``risk_adapter`` overrides ``α`` in :meth:`predict`.
+
+    :param observation_space: Observation space
+    :param action_space: Action space
+    :param lr_schedule: Learning rate schedule (could be constant)
+    :param n_tau_act: Number of fractions ``K`` for acting
+    :param n_cos: Number of cosine features of the fraction embedding
+    :param net_arch: Hidden layers of the head, after the Hadamard product
+    :param torso_arch: Hidden layers between the features and the Hadamard product
+    :param activation_fn: Activation function
+    :param features_extractor_class: Features extractor to use.
+    :param features_extractor_kwargs: Keyword arguments to pass to the features extractor.
+    :param normalize_images: Whether to normalize images or not, dividing by 255.0 (True by default)
+    :param optimizer_class: The optimizer to use, ``th.optim.Adam`` by default
+    :param optimizer_kwargs: Additional keyword arguments, excluding the learning rate, to pass to the optimizer
+    :param alpha: CVaR level in ``(0, 1]`` for acting, a scalar or one value per sample (1 is risk-neutral)
+    :param risk_distortion: Optional map ``u -> τ`` (see :mod:`sb3_guider.common.risk`) used instead of CVaR_α
+    """
+
+    quantile_net: ImplicitQuantileNetwork
+    quantile_net_target: ImplicitQuantileNetwork
+    action_space: spaces.Discrete
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        lr_schedule: Schedule,
+        n_tau_act: int = 32,
+        n_cos: int = 64,
+        net_arch: list[int] | None = None,
+        torso_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        alpha: float | np.ndarray = 1.0,
+        risk_distortion: RiskDistortion | None = None,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor_class,
+            features_extractor_kwargs,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            normalize_images=normalize_images,
+        )
+        _check_positive_int("n_tau_act", n_tau_act)
+        _check_positive_int("n_cos", n_cos)
+        default_torso, default_head = _default_arch(features_extractor_class)
+        if net_arch is None:
+            net_arch = default_head
+        if torso_arch is None:
+            torso_arch = default_torso
+
+        self.n_tau_act = n_tau_act
+        self.n_cos = n_cos
+        self.net_arch = net_arch
+        self.torso_arch = torso_arch
+        self.activation_fn = activation_fn
+        self.risk_distortion = risk_distortion
+        self.risk_adapter: RiskAdapter | None = None
+        self.alpha: float | np.ndarray = 1.0
+        self.set_alpha(alpha)
+        # CVaR levels used by the last call to predict(), one per sample (for logging)
+        self.last_alpha: np.ndarray | None = None
+        self._call_alpha: np.ndarray | None = None
+
+        self.net_args = {
+            "observation_space": self.observation_space,
+            "action_space": self.action_space,
+            "net_arch": self.net_arch,
+            "torso_arch": self.torso_arch,
+            "n_cos": self.n_cos,
+            "n_tau_act": self.n_tau_act,
+            "activation_fn": self.activation_fn,
+            "normalize_images": normalize_images,
+        }
+        self._build(lr_schedule)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        """
+        Create the network and the optimizer.
+
+        :param lr_schedule: Learning rate schedule
+            lr_schedule(1) is the initial learning rate
+        """
+        self.quantile_net = self.make_quantile_net()
+        self.quantile_net_target = self.make_quantile_net()
+        self.quantile_net_target.load_state_dict(self.quantile_net.state_dict())
+        self.quantile_net_target.set_training_mode(False)
+
+        # Setup optimizer with initial learning rate (the target network is not optimized)
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            self.quantile_net.parameters(),
+            lr=lr_schedule(1),
+            **self.optimizer_kwargs,
+        )
+
+    def make_quantile_net(self) -> ImplicitQuantileNetwork:
+        # Make sure we always have separate networks for features extractors etc
+        net_args = self._update_features_extractor(self.net_args, features_extractor=None)
+        return ImplicitQuantileNetwork(**net_args).to(self.device)
+
+    def set_alpha(self, alpha: float | np.ndarray | th.Tensor) -> None:
+        """
+        Set the CVaR level used for acting.
+
+        :param alpha: A scalar in ``(0, 1]``, or one value per sample (per VecEnv slot), shape ``(n_slots,)``
+        """
+        check_alpha(alpha)
+        if isinstance(alpha, th.Tensor):
+            alpha = alpha.detach().cpu().numpy()
+        if np.ndim(alpha) == 0:
+            self.alpha = float(alpha)
+        elif np.ndim(alpha) == 1:
+            self.alpha = np.asarray(alpha, dtype=np.float32).copy()
+        else:
+            raise ValueError(f"alpha must be a scalar or a 1-D array (one value per slot), got shape {np.shape(alpha)}")
+
+    def _alpha_tensor(self, batch_size: int, alpha: float | np.ndarray | None = None) -> th.Tensor:
+        """The CVaR levels of a batch, shape ``(batch_size, 1)``."""
+        if alpha is None:
+            alpha = self.alpha
+        if np.ndim(alpha) == 0:
+            return th.full((batch_size, 1), float(alpha), device=self.device)
+        alpha_array = np.asarray(alpha, dtype=np.float32).reshape(-1)
+        if alpha_array.shape[0] != batch_size:
+            raise ValueError(f"Got {alpha_array.shape[0]} CVaR levels for a batch of {batch_size} observations")
+        return th.as_tensor(alpha_array, device=self.device).unsqueeze(1)
+
+    def acting_taus(self, batch_size: int, deterministic: bool = False, alpha: float | np.ndarray | None = None) -> th.Tensor:
+        """
+        The fractions at which actions are evaluated.
+
+        :param batch_size: Number of samples
+        :param deterministic: Use the midpoint grid instead of uniform draws
+        :param alpha: CVaR levels (scalar or ``(batch_size,)``); defaults to ``self.alpha``
+        :return: Fractions, shape ``(batch_size, n_tau_act)``
+        """
+        if deterministic:
+            base = midpoint_fractions(batch_size, self.n_tau_act, self.device)
+        else:
+            base = th.rand(batch_size, self.n_tau_act, device=self.device)
+        if self.risk_distortion is not None:
+            return self.risk_distortion(base)
+        return self._alpha_tensor(batch_size, alpha) * base  # (batch_size, n_tau_act)
+
+    def q_values(self, obs: PyTorchObs, deterministic: bool = False, alpha: float | np.ndarray | None = None) -> th.Tensor:
+        """
+        Distorted expectation of the return of every action (CVaR_α by default).
+
+        :param obs: Observation
+        :param deterministic: Use the midpoint fraction grid
+        :param alpha: CVaR levels (scalar or one per sample); defaults to ``self.alpha``
+        :return: Values, shape ``(batch_size, n_actions)``
+        """
+        taus = self.acting_taus(_batch_size(obs), deterministic, alpha)
+        return self.quantile_net(obs, taus).mean(dim=1)
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def _predict(self, obs: PyTorchObs, deterministic: bool = True, alpha: float | np.ndarray | None = None) -> th.Tensor:
+        if alpha is None:
+            alpha = self._call_alpha
+        return self.q_values(obs, deterministic, alpha).argmax(dim=1).reshape(-1)
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        Get the policy action from an observation; with a ``risk_adapter`` set, it first resets the adapter's state of
+        the slots in ``episode_start`` and asks it for the CVaR level of every sample.
+
+        :param observation: the input observation
+        :param state: The last hidden states (unused, passed through)
+        :param episode_start: The slots whose episode starts with this observation
+        :param deterministic: Act on the midpoint fraction grid (reproducible) instead of random fractions
+        :return: the actions and the (unchanged) state
+        """
+        vectorized = self.is_vectorized_observation(observation)
+        batched = observation if vectorized else _add_batch_dim(observation)
+        first = next(iter(batched.values())) if isinstance(batched, dict) else batched
+        batch_size = len(first)
+        alpha: np.ndarray | None = None
+        if self.risk_adapter is not None:
+            if episode_start is not None:
+                self.risk_adapter.reset(np.asarray(episode_start, dtype=bool).reshape(batch_size))
+            quantiles = None
+            if getattr(self.risk_adapter, "needs_quantiles", False):
+                quantiles = self.risk_neutral_quantiles(batched)
+            alpha = np.asarray(self.risk_adapter.alpha(batched, quantiles), dtype=np.float32).reshape(-1)
+            check_alpha(alpha)
+        self._call_alpha = alpha
+        try:
+            actions, state = super().predict(observation, state, episode_start, deterministic)
+        finally:
+            self._call_alpha = None
+        if alpha is not None:
+            self.last_alpha = alpha
+        elif np.ndim(self.alpha) == 0:
+            self.last_alpha = np.full(batch_size, self.alpha, dtype=np.float32)
+        else:
+            self.last_alpha = np.asarray(self.alpha, dtype=np.float32)
+        return actions, state
+
+    def risk_neutral_quantiles(self, observation: np.ndarray | dict[str, np.ndarray] | PyTorchObs) -> th.Tensor:
+        """
+        Quantiles at the sorted midpoint grid of ``n_tau_act`` fractions (no gradient).
+
+        :param observation: A batch of observations (numpy or tensor)
+        :return: Quantiles, shape ``(batch_size, n_tau_act, n_actions)``
+        """
+        obs_tensor: PyTorchObs
+        if isinstance(observation, th.Tensor):
+            obs_tensor = observation
+        elif isinstance(observation, dict) and all(isinstance(v, th.Tensor) for v in observation.values()):
+            obs_tensor = {key: th.as_tensor(value) for key, value in observation.items()}
+        else:
+            obs_tensor, _ = self.obs_to_tensor(observation)  # type: ignore[arg-type]
+        with th.no_grad():
+            taus = midpoint_fractions(_batch_size(obs_tensor), self.n_tau_act, self.device)
+            return self.quantile_net(obs_tensor, taus)
+
+    def uncertainty(
+        self, observation: np.ndarray | dict[str, np.ndarray] | PyTorchObs, tail_fraction: float = 0.1
+    ) -> th.Tensor:
+        """
+        Uncertainty ``U(s)`` of GUIDER Eq. 2 on the sorted midpoint grid of ``n_tau_act`` fractions:
+        ``max_a`` (mean of the top ``m`` quantiles - mean of the bottom ``m``), ``m = floor(tail_fraction * n_tau_act)``.
+
+        :param observation: A batch of observations
+        :param tail_fraction: Share of the fractions in each tail
+        :return: One value per sample, shape ``(batch_size,)``
+        """
+        return quantile_uncertainty(self.risk_neutral_quantiles(observation), tail_fraction=tail_fraction)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                n_tau_act=self.n_tau_act,
+                n_cos=self.n_cos,
+                net_arch=self.net_arch,
+                torso_arch=self.torso_arch,
+                activation_fn=self.activation_fn,
+                lr_schedule=self._dummy_schedule,  # dummy lr schedule, not needed for loading policy alone
+                optimizer_class=self.optimizer_class,
+                optimizer_kwargs=self.optimizer_kwargs,
+                features_extractor_class=self.features_extractor_class,
+                features_extractor_kwargs=self.features_extractor_kwargs,
+                alpha=self.alpha,
+                risk_distortion=self.risk_distortion,
+            )
+        )
+        return data
+
+    def set_training_mode(self, mode: bool) -> None:
+        """
+        Put the policy in either training or evaluation mode.
+        This affects certain modules, such as batch normalisation and dropout.
+
+        :param mode: if true, set to training mode, else set to evaluation mode
+        """
+        self.quantile_net.set_training_mode(mode)
+        self.training = mode
+
+
+def _add_batch_dim(observation: np.ndarray | dict[str, np.ndarray]) -> np.ndarray | dict[str, np.ndarray]:
+    if isinstance(observation, dict):
+        return {key: np.expand_dims(np.asarray(value), 0) for key, value in observation.items()}
+    return np.expand_dims(np.asarray(observation), 0)
+
+
+MlpPolicy = IQNPolicy
+
+
+class MultiRobotPolicy(IQNPolicy):
+    """
+    IQN policy with Lin et al.'s network for the 39-D multi-robot observation (100,453 parameters per network with
+    9 actions): :class:`MultiRobotExtractor` (4→32, 15→120, 20→160, concatenated to 312), cosine embedding 64→312,
+    Hadamard product, head 312→156→156→n_actions. Same parameters as :class:`IQNPolicy`.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        lr_schedule: Schedule,
+        n_tau_act: int = 32,
+        n_cos: int = 64,
+        net_arch: list[int] | None = None,
+        torso_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = MultiRobotExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        alpha: float | np.ndarray = 1.0,
+        risk_distortion: RiskDistortion | None = None,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            n_tau_act,
+            n_cos,
+            net_arch,
+            torso_arch,
+            activation_fn,
+            features_extractor_class,
+            features_extractor_kwargs,
+            normalize_images,
+            optimizer_class,
+            optimizer_kwargs,
+            alpha,
+            risk_distortion,
+        )
+
+
+class CnnPolicy(IQNPolicy):
+    """
+    IQN policy for image observations (``NatureCNN`` features are ``ψ(s)``, head ``[512]``).
+    Same parameters as :class:`IQNPolicy`.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        lr_schedule: Schedule,
+        n_tau_act: int = 32,
+        n_cos: int = 64,
+        net_arch: list[int] | None = None,
+        torso_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        alpha: float | np.ndarray = 1.0,
+        risk_distortion: RiskDistortion | None = None,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            n_tau_act,
+            n_cos,
+            net_arch,
+            torso_arch,
+            activation_fn,
+            features_extractor_class,
+            features_extractor_kwargs,
+            normalize_images,
+            optimizer_class,
+            optimizer_kwargs,
+            alpha,
+            risk_distortion,
+        )
+
+
+class MultiInputPolicy(IQNPolicy):
+    """IQN policy for ``Dict`` observations (``CombinedExtractor``). Same parameters as :class:`IQNPolicy`."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        lr_schedule: Schedule,
+        n_tau_act: int = 32,
+        n_cos: int = 64,
+        net_arch: list[int] | None = None,
+        torso_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        alpha: float | np.ndarray = 1.0,
+        risk_distortion: RiskDistortion | None = None,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            n_tau_act,
+            n_cos,
+            net_arch,
+            torso_arch,
+            activation_fn,
+            features_extractor_class,
+            features_extractor_kwargs,
+            normalize_images,
+            optimizer_class,
+            optimizer_kwargs,
+            alpha,
+            risk_distortion,
+        )

@@ -1,0 +1,52 @@
+"""The quantile Huber loss of IQN with explicit fractions and a Huber threshold ``kappa``."""
+
+from __future__ import annotations
+
+import torch as th
+
+
+def quantile_huber_loss(
+    current_quantiles: th.Tensor,
+    target_quantiles: th.Tensor,
+    taus: th.Tensor,
+    kappa: float = 1.0,
+    reduction: str = "mean",
+) -> th.Tensor:
+    """
+    Pairwise quantile Huber loss of IQN (Dabney et al., 2018, Eq. 3 and 10)::
+
+        ρ(δ_ij; τ_i) = |τ_i − 1{δ_ij < 0}| · H_κ(δ_ij) / κ,   δ_ij = y_j − θ_i,
+        loss = mean over the batch of Σ_i (1/N') Σ_j ρ(δ_ij; τ_i)
+
+    with ``H_κ(δ) = δ²/2`` if ``|δ| ≤ κ`` else ``κ(|δ| − κ/2)``. For ``kappa=1`` and ``reduction="mean"`` this equals
+    ``sb3_contrib.common.utils.quantile_huber_loss(current, target, cum_prob=taus.unsqueeze(-1))``.
+
+    :param current_quantiles: Predictions ``θ_i`` at the fractions ``taus``, shape ``(batch_size, n_tau)``
+    :param target_quantiles: Targets ``y_j`` (no gradient), shape ``(batch_size, n_target_tau)``
+    :param taus: Fractions of the predictions, shape ``(batch_size, n_tau)``
+    :param kappa: Huber threshold, ``> 0``
+    :param reduction: ``"mean"`` (a scalar) or ``"none"`` (one loss per sample, shape ``(batch_size,)``)
+    :return: The loss
+    """
+    if kappa <= 0:
+        raise ValueError(f"kappa must be > 0, got {kappa!r}")
+    if reduction not in ("mean", "none"):
+        raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
+    if current_quantiles.ndim != 2 or target_quantiles.ndim != 2 or taus.shape != current_quantiles.shape:
+        raise ValueError(
+            "expected current_quantiles and taus of shape (batch_size, n_tau) and target_quantiles of shape "
+            f"(batch_size, n_target_tau), got {tuple(current_quantiles.shape)}, {tuple(taus.shape)} "
+            f"and {tuple(target_quantiles.shape)}"
+        )
+    if current_quantiles.shape[0] != target_quantiles.shape[0]:
+        raise ValueError(
+            f"batch sizes differ: {current_quantiles.shape[0]} predictions vs {target_quantiles.shape[0]} targets"
+        )
+    pairwise_delta = target_quantiles.unsqueeze(-2) - current_quantiles.unsqueeze(-1)  # (batch_size, n_tau, n_target_tau)
+    abs_delta = pairwise_delta.abs()
+    huber = th.where(abs_delta > kappa, kappa * (abs_delta - 0.5 * kappa), 0.5 * pairwise_delta**2)
+    weight = (taus.unsqueeze(-1) - (pairwise_delta.detach() < 0).to(taus.dtype)).abs()  # (batch_size, n_tau, n_target_tau)
+    per_sample = (weight * huber / kappa).mean(dim=-1).sum(dim=-1)  # (batch_size,)
+    if reduction == "none":
+        return per_sample
+    return per_sample.mean()
