@@ -4,13 +4,14 @@ import guider_envs.registration  # noqa: F401  (registers the gymnasium ids)
 from sb3_guider.baselines import BaselineController, IAPFController, RVOController
 from sb3_guider.common.buffers import MultiRobotDictReplayBuffer, MultiRobotReplayBuffer
 from sb3_guider.common.risk import ConstantRisk, RiskAdapter
-from sb3_guider.common.risk_adapters import AdaRisk, FunctionRisk
+from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk, FunctionRisk
 from sb3_guider.common.vec_env import MultiRobotVecEnv, make_multi_robot_vec_env
 from sb3_guider.iqn import IQN
 from sb3_guider.version import __version__
 
 __all__ = [
     "IQN",
+    "ARTRisk",
     "AdaRisk",
     "BaselineController",
     "ConstantRisk",

@@ -132,6 +132,12 @@ class RiskAdapter(Protocol):
     those slots' observations; per-slot state (filters, histories) must be cleared there. An adapter that wants the
     quantiles sets ``needs_quantiles = True``; it then receives the risk-neutral quantiles of the current
     observations, shape ``(n_slots, n_tau, n_actions)``, evaluated at the sorted midpoint fractions.
+
+    An adapter that learns from the actions taken (ART-IQN) may also define
+    ``observe_actions(observations, actions, quantile_fn)``; the policy calls it after choosing the actions, with
+    ``quantile_fn(taus)`` evaluating the risk-neutral quantiles of those observations at the fractions ``taus``
+    ``(n_tau,)``, returning ``(n_slots, n_tau, n_actions)``. During training the actions are the greedy CVaR actions
+    before epsilon-exploration.
     """
 
     needs_quantiles: bool

@@ -448,6 +448,9 @@ class IQNPolicy(BasePolicy):
             actions, state = super().predict(observation, state, episode_start, deterministic)
         finally:
             self._call_alpha = None
+        observe_actions = getattr(self.risk_adapter, "observe_actions", None)
+        if observe_actions is not None:
+            observe_actions(batched, np.asarray(actions).reshape(batch_size), lambda taus: self.quantiles_at(batched, taus))
         if alpha is not None:
             self.last_alpha = alpha
         elif np.ndim(self.alpha) == 0:
@@ -473,6 +476,18 @@ class IQNPolicy(BasePolicy):
         with th.no_grad():
             taus = midpoint_fractions(_batch_size(obs_tensor), self.n_tau_act, self.device)
             return self.quantile_net(obs_tensor, taus)
+
+    def quantiles_at(self, observation: np.ndarray | dict[str, np.ndarray], taus: np.ndarray | th.Tensor) -> np.ndarray:
+        """
+        Risk-neutral quantiles at the same fractions ``taus`` ``(n_tau,)`` for every sample (no gradient).
+
+        :return: ``(batch_size, n_tau, n_actions)``
+        """
+        obs_tensor, _ = self.obs_to_tensor(observation)
+        fractions = th.as_tensor(taus, dtype=th.float32, device=self.device).reshape(1, -1)
+        with th.no_grad():
+            quantiles = self.quantile_net(obs_tensor, fractions.expand(_batch_size(obs_tensor), -1))
+        return quantiles.cpu().numpy()
 
     def uncertainty(
         self, observation: np.ndarray | dict[str, np.ndarray] | PyTorchObs, tail_fraction: float = 0.1

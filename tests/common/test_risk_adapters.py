@@ -5,7 +5,7 @@ import pytest
 
 from guider_envs import Situation
 from sb3_guider.common.risk import RiskAdapter
-from sb3_guider.common.risk_adapters import AdaRisk, FunctionRisk
+from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk, FunctionRisk
 
 
 def obs_with(obstacles=(), robots=()):
@@ -67,3 +67,72 @@ def test_function_risk_rejects_non_finite_output_and_untrusted_files(tmp_path):
     assert adapter.alpha(obs_with()[None])[0] == pytest.approx(20 / np.e / 10, rel=1e-6)
     with pytest.raises(ValueError, match="no function"):
         FunctionRisk.from_file(path, name="other", trusted=True)
+
+
+def run_art(tcvs, **kwargs):
+    art = ARTRisk(**kwargs)
+    art.reset(np.ones(1, dtype=bool))
+    alphas = []
+    for tcv in tcvs:
+        art.update(np.array([tcv]))
+        alphas.append(float(art.current_alpha()[0]))
+    return alphas
+
+
+def test_art_initial_alpha_and_limits():
+    art = ARTRisk()
+    art.reset(np.ones(2, dtype=bool))
+    np.testing.assert_allclose(art.alpha(np.zeros((2, 39))), [0.99777] * 2, atol=1e-5)
+    art._weights[:] = [[50.0, -50.0], [-50.0, 50.0]]
+    np.testing.assert_allclose(art.current_alpha(), [0.1, 1.0], atol=1e-6)
+
+
+def test_art_tcv_of_constant_and_linear_quantiles():
+    fractions = ARTRisk.TCV_FRACTIONS
+    assert ARTRisk.tail_variance(np.full(8, 3.0)) == 0.0
+    c = 7.0
+    assert ARTRisk.tail_variance(c * fractions + 2.0) == pytest.approx(c**2 * 140 / 8192)
+
+
+def test_art_regression_sequences_of_algorithms_md_section_3():
+    expected = [0.9978, 0.9951, 0.9910, 0.9848, 0.9753, 0.9636, 0.9542, 0.9468, 0.9426, 0.9426, 0.9426, 0.9426]
+    np.testing.assert_allclose(run_art([0.1] * 12), expected, atol=5e-5)
+    np.testing.assert_allclose(run_art([1.0] * 4), [0.9978, 0.2073, 0.1003, 0.1000], atol=5e-5)
+    falling = run_art([0.1] * 6 + [0.05] * 6)
+    assert max(falling[7:]) > falling[6]  # less uncertainty: the forecaster turns back towards risk-neutral
+
+
+def test_art_keeps_independent_state_per_slot_and_resets_per_episode():
+    art = ARTRisk()
+    art.reset(np.ones(2, dtype=bool))
+    for _ in range(3):
+        art.update(np.array([1.0, 0.0]))
+    a = art.current_alpha()
+    assert a[0] < 0.2 and a[1] == pytest.approx(0.99777, abs=1e-5)
+    art.reset(np.array([True, False]))
+    assert art.current_alpha()[0] == pytest.approx(0.99777, abs=1e-5)
+
+
+def test_art_options_and_validation():
+    assert run_art([1.0] * 3, warmup_steps=2) == pytest.approx([0.99777] * 3, abs=1e-5)
+    normalized = run_art([1.0] * 6, normalize_feedback=True)
+    assert min(normalized) > 0.5  # the z-scored feedback does not collapse alpha on a constant TCV
+    with pytest.raises(ValueError, match="arms"):
+        ARTRisk(arms=(0.0, 1.0))
+    with pytest.raises(ValueError, match="window"):
+        ARTRisk(window=0)
+
+
+def test_art_drives_an_iqn_policy_through_predict():
+    from guider_envs import ScenarioConfig
+    from sb3_guider import IQN, MultiRobotVecEnv
+
+    venv = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=1, seed=0)
+    art = ARTRisk()
+    model = IQN("MlpPolicy", venv, risk_adapter=art, learning_starts=10_000, seed=0, policy_kwargs={"net_arch": [16]})
+    obs = venv.reset()
+    model.predict(obs, episode_start=np.ones(3, dtype=bool), deterministic=True)
+    assert art._steps.tolist() == [1, 1, 1]
+    model.predict(obs, deterministic=True)
+    assert art._steps.tolist() == [2, 2, 2]
+    assert not np.allclose(art.current_alpha(), 0.99777)  # the forecaster moved
