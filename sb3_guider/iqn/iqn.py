@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from collections import deque
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -18,7 +19,7 @@ from stable_baselines3.common.type_aliases import (
     TrainFreq,
     TrainFrequencyUnit,
 )
-from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update
+from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update, safe_mean
 
 from sb3_guider.common.risk import RiskAdapter
 from sb3_guider.iqn.policies import (
@@ -422,6 +423,23 @@ class IQN(OffPolicyAlgorithm):
         inactive = np.fromiter((not info.get("active", True) for info in infos), dtype=bool, count=len(infos))
         self._last_episode_starts = np.asarray(dones, dtype=bool) | inactive
 
+    def _update_info_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray | None = None) -> None:
+        super()._update_info_buffer(infos, dones)
+        # Collisions of finished episodes (slots of MultiRobotVecEnv report ``collided``), for rollout/collision_rate.
+        if getattr(self, "ep_collision_buffer", None) is None or self.ep_collision_buffer.maxlen != self._stats_window_size:
+            self.ep_collision_buffer: deque[bool] = deque(maxlen=self._stats_window_size)
+        if dones is None:
+            return
+        for info, done in zip(infos, dones, strict=True):
+            if done and "collided" in info:
+                self.ep_collision_buffer.append(bool(info["collided"]))
+
+    def dump_logs(self) -> None:
+        buffer = getattr(self, "ep_collision_buffer", None)
+        if buffer:
+            self.logger.record("rollout/collision_rate", safe_mean(list(buffer)))
+        super().dump_logs()
+
     def learn(
         self: SelfIQN,
         total_timesteps: int,
@@ -441,7 +459,7 @@ class IQN(OffPolicyAlgorithm):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["quantile_net", "quantile_net_target"]  # noqa: RUF005
+        return super()._excluded_save_params() + ["quantile_net", "quantile_net_target", "ep_collision_buffer"]  # noqa: RUF005
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]
