@@ -1,7 +1,8 @@
 """The ``guider`` command line.
 
 ``guider demo``: one scripted episode (a goal-seeking controller that ignores hazards) in a Maritime or Terrestrial
-world, saved as a PNG of the last frame and a GIF of the episode. The full GUIDER pipeline will be
+world, saved as a PNG of the last frame and a GIF of the episode. ``guider evaluate``: run methods on an evaluation
+protocol (``zoo_configs/eval/*.yml``) and write tables and figures. The full GUIDER pipeline will be
 ``guider reproduce``.
 """
 
@@ -11,6 +12,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from guider_envs import BatchedWorld, ScenarioConfig, ScenarioError, resolve_world
 from guider_envs.rendering import rollout_frames, save_episode
@@ -41,6 +43,61 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _method_specs(args: argparse.Namespace) -> list[Any]:
+    from sb3_guider.evaluation import MethodSpec
+
+    specs = [MethodSpec(name=name) for name in args.methods or []]
+    for text in args.method_json or []:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"--method-json {text!r} is not valid JSON: {error}") from error
+        if not isinstance(data, dict) or not set(data) <= {"name", "kwargs", "label", "seed"} or "name" not in data:
+            raise ValueError(f"--method-json needs an object with 'name' and optional 'kwargs', 'label', 'seed'; got {text!r}")
+        specs.append(MethodSpec(**data))
+    if not specs:
+        raise ValueError("give at least one method (--methods or --method-json)")
+    return specs
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from sb3_guider.evaluation import evaluate, load_protocol, write_report
+
+    protocol = load_protocol(args.protocol, trials=args.trials)  # every check before any episode runs
+    specs = _method_specs(args)
+    trajectories = None
+    if not args.no_trajectories:
+        if args.trajectories:
+            condition, _, trial = args.trajectories.rpartition(":")
+            if not condition or not trial.isdigit():
+                raise ValueError(f"--trajectories must be CONDITION:TRIAL, got {args.trajectories!r}")
+            if condition not in {c.name for c in protocol.conditions}:
+                raise ValueError(f"--trajectories: no condition {condition!r} in {args.protocol}")
+            trajectories = (condition, int(trial))
+        else:
+            trajectories = (max(protocol.conditions, key=lambda c: c.robots).name, 0)
+    out = Path(args.out or Path("results") / "eval" / protocol.name)
+    results = evaluate(
+        specs, protocol, workers=args.workers, out=out, chunk_size=args.chunk_size, progress=not args.no_progress
+    )
+    paths = write_report(results, out, trajectories=trajectories)
+    from sb3_guider.evaluation import markdown_table
+
+    print(markdown_table(results))
+    print(
+        json.dumps(
+            {
+                "protocol": protocol.name,
+                "n_episodes": len(results.episodes),
+                "complete": results.complete,
+                **{k: str(v) for k, v in paths.items()},
+            },
+            indent=2,
+        )
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``guider`` command."""
     parser = argparse.ArgumentParser(prog="guider", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -55,6 +112,24 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--out", default="results/demo")
     demo.set_defaults(func=_demo)
+
+    ev = sub.add_parser("evaluate", help="evaluate methods on a protocol (tables, CSV/JSON, figures; resumable)")
+    ev.add_argument("--methods", nargs="*", default=None, help="registered method names, e.g. iapf rvo")
+    ev.add_argument(
+        "--method-json",
+        action="append",
+        help='a method spec as JSON, e.g. \'{"name": "iqn", "kwargs": {"path": "m.zip"}, "label": "IQN", "seed": 0}\'; '
+        "repeat it, one per training seed with a common label, for mean ± SD",
+    )
+    ev.add_argument("--protocol", required=True, help="protocol YAML, e.g. zoo_configs/eval/maritime.yml")
+    ev.add_argument("--workers", type=int, default=1)
+    ev.add_argument("--out", default=None, help="output directory (default results/eval/<protocol>); reruns resume there")
+    ev.add_argument("--trials", type=int, default=None, help="override the trials of every condition (first seeds)")
+    ev.add_argument("--chunk-size", type=int, default=25, help="trials per work unit (resume granularity)")
+    ev.add_argument("--trajectories", default=None, help="CONDITION:TRIAL of the Figure-7 panel (default: most robots, 0)")
+    ev.add_argument("--no-trajectories", action="store_true", help="skip the Figure-7 panel")
+    ev.add_argument("--no-progress", action="store_true")
+    ev.set_defaults(func=_evaluate)
     return parser
 
 

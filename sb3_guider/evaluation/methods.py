@@ -1,0 +1,155 @@
+"""Methods under evaluation: picklable specs and a registry of factories that build predictors inside workers.
+
+A *method* is any object with the SB3 predictor signature
+``predict(observation (n, 39), state=None, episode_start=None, deterministic=True) -> (actions (n,), state)``.
+Workers never receive the predictor itself (a torch model does not travel well between processes); they receive a
+:class:`MethodSpec` (registry name + keyword arguments such as a checkpoint path) and the factory registered under
+that name, and build the predictor there. Factories must therefore be importable module-level callables.
+
+A method may expose ``reset(slot_mask)``: it is then treated as stateful. At every episode start the harness calls
+``reset(np.ones(n_robots, bool))`` and passes the observations of *all* robots of the world at every step (rows in
+robot order, zero rows for robots that finished, whose actions are ignored), so row ``i`` is always robot ``i``.
+Stateless methods get the active robots' rows only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from sb3_guider.baselines import IAPFController, RVOController
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """The SB3 ``PolicyPredictor`` signature the harness calls."""
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Actions for a batch of observations."""
+        ...
+
+
+#: A factory builds a predictor from the keyword arguments of a :class:`MethodSpec`.
+MethodFactory = Callable[..., Predictor]
+
+_REGISTRY: dict[str, MethodFactory] = {}
+
+
+def register_method(name: str, factory: MethodFactory, overwrite: bool = False) -> None:
+    """
+    Make a method available to :func:`sb3_guider.evaluation.evaluate` and ``guider evaluate`` under ``name``.
+
+    :param name: Registry name used in :class:`MethodSpec` and on the command line.
+    :param factory: Module-level callable (it is pickled by reference into spawned workers) returning a predictor;
+        it receives the spec's ``kwargs``.
+    :param overwrite: Replace an existing registration instead of raising.
+    :raises ValueError: ``name`` is taken (and ``overwrite`` is false) or ``factory`` is not callable.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"method name must be a non-empty string, got {name!r}")
+    if not callable(factory):
+        raise ValueError(f"factory for {name!r} must be callable, got {type(factory).__name__}")
+    if name in _REGISTRY and not overwrite and _REGISTRY[name] is not factory:
+        raise ValueError(f"method {name!r} is already registered; pass overwrite=True to replace it")
+    _REGISTRY[name] = factory
+
+
+def registered_methods() -> list[str]:
+    """Names of the registered methods, sorted."""
+    return sorted(_REGISTRY)
+
+
+def method_factory(name: str) -> MethodFactory:
+    """
+    The factory registered under ``name``.
+
+    :param name: Registry name.
+    :raises ValueError: unknown name (the message lists the known ones).
+    """
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown method {name!r}; registered methods: {registered_methods()}")
+    return _REGISTRY[name]
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """
+    What a worker needs to build one method instance.
+
+    :param name: Registry name of the factory.
+    :param kwargs: Keyword arguments of the factory (JSON-serialisable: they enter the resume key).
+    :param label: Row name in tables and plots; specs sharing a label are aggregated as mean ± SD across them
+        (e.g. one spec per training seed of an RL method). Defaults to ``name``.
+    :param seed: Training seed of this instance, if any (metadata; distinguishes specs of one label).
+    """
+
+    name: str
+    kwargs: Mapping[str, Any] = field(default_factory=dict)
+    label: str | None = None
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        try:
+            json.dumps(dict(self.kwargs), sort_keys=True)
+        except TypeError as error:
+            raise ValueError(f"MethodSpec {self.name!r}: kwargs must be JSON-serialisable ({error})") from error
+
+    @property
+    def display(self) -> str:
+        """The label, or the registry name."""
+        return self.label or self.name
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form (also what the resume key hashes)."""
+        return {"name": self.name, "kwargs": dict(self.kwargs), "label": self.display, "seed": self.seed}
+
+    @property
+    def key(self) -> str:
+        """Short stable hash of the spec."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+    def build(self, factory: MethodFactory | None = None) -> Predictor:
+        """
+        Build the predictor.
+
+        :param factory: The factory to use (workers get it from the parent); defaults to the registry entry.
+        """
+        return (factory or method_factory(self.name))(**dict(self.kwargs))
+
+
+def as_spec(method: str | MethodSpec) -> MethodSpec:
+    """
+    Normalise a method given as a registry name or a spec.
+
+    :param method: ``"iapf"`` or a :class:`MethodSpec`.
+    """
+    if isinstance(method, MethodSpec):
+        return method
+    if isinstance(method, str):
+        return MethodSpec(name=method)
+    raise ValueError(f"a method must be a registry name or a MethodSpec, got {type(method).__name__}")
+
+
+def make_iapf(**kwargs: Any) -> IAPFController:
+    """Factory of the IAPF baseline (keyword arguments go to :class:`IAPFController`)."""
+    return IAPFController(**kwargs)
+
+
+def make_rvo(**kwargs: Any) -> RVOController:
+    """Factory of the RVO baseline (keyword arguments go to :class:`RVOController`)."""
+    return RVOController(**kwargs)
+
+
+register_method("iapf", make_iapf)
+register_method("rvo", make_rvo)

@@ -1,0 +1,99 @@
+"""The results of a run: episodes, per-instance metrics and per-label summaries (mean ± SD across seeds)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from sb3_guider.evaluation.methods import MethodSpec
+from sb3_guider.evaluation.metrics import METRICS, EpisodeRecord, Summary, condition_metrics, summarise
+from sb3_guider.evaluation.protocol import Protocol
+
+
+@dataclass(frozen=True)
+class EvaluationResults:
+    """
+    What :func:`~sb3_guider.evaluation.evaluate` returns.
+
+    :param protocol: The protocol that was run.
+    :param specs: The method instances, in the order given.
+    :param episodes: Every episode, sorted by (method, condition, trial) in protocol order.
+    :param complete: Whether every unit of the run has finished (false after ``max_units`` stopped it).
+    """
+
+    protocol: Protocol
+    specs: tuple[MethodSpec, ...]
+    episodes: tuple[EpisodeRecord, ...]
+    complete: bool = True
+
+    @classmethod
+    def build(
+        cls, protocol: Protocol, specs: Sequence[MethodSpec], episodes: Sequence[EpisodeRecord], complete: bool = True
+    ) -> EvaluationResults:
+        """
+        Sort the episodes into a canonical order (independent of worker count and finishing order).
+
+        :param protocol: The protocol.
+        :param specs: The method instances.
+        :param episodes: Their episodes, in any order.
+        :param complete: Whether all units finished.
+        """
+        spec_order = {s.key: i for i, s in enumerate(specs)}
+        condition_order = {c.name: i for i, c in enumerate(protocol.conditions)}
+        ordered = sorted(episodes, key=lambda e: (spec_order[e.method], condition_order[e.condition], e.trial))
+        return cls(protocol, tuple(specs), tuple(ordered), complete)
+
+    @property
+    def labels(self) -> list[str]:
+        """Method labels (table rows), in the order first given."""
+        return list(dict.fromkeys(s.display for s in self.specs))
+
+    def episodes_of(self, spec: MethodSpec, condition: str | None = None) -> list[EpisodeRecord]:
+        """
+        The episodes of one method instance.
+
+        :param spec: The instance.
+        :param condition: A condition name, or ``None`` for the whole protocol.
+        """
+        return [e for e in self.episodes if e.method == spec.key and (condition is None or e.condition == condition)]
+
+    def metrics(self, spec: MethodSpec, condition: str | None = None) -> dict[str, float]:
+        """
+        Metrics of one method instance (see :func:`~sb3_guider.evaluation.metrics.condition_metrics`).
+
+        :param spec: The instance.
+        :param condition: A condition name, or ``None``: pooled over every episode of the protocol.
+        """
+        return condition_metrics(self.episodes_of(spec, condition))
+
+    def summary(self, label: str, condition: str | None = None) -> dict[str, Summary]:
+        """
+        Metrics of a label: mean ± SD across its instances (training seeds).
+
+        :param label: Method label.
+        :param condition: A condition name, or ``None`` for the whole protocol.
+        """
+        per_instance = [
+            self.metrics(s, condition) for s in self.specs if s.display == label and self.episodes_of(s, condition)
+        ]
+        return {m: summarise(values[m] for values in per_instance) for m in METRICS}
+
+    def condition_rows(self) -> list[dict[str, Any]]:
+        """Flat rows ``label, condition, robots, <metric>_mean, <metric>_sd, seeds`` per (label, condition) and overall."""
+        rows = []
+        for label in self.labels:
+            for condition in [*self.protocol.conditions, None]:
+                name = None if condition is None else condition.name
+                summary = self.summary(label, name)
+                row: dict[str, Any] = {
+                    "method": label,
+                    "condition": "all" if condition is None else condition.name,
+                    "robots": "" if condition is None else condition.robots,
+                    "seeds": summary["tsr"].n,
+                }
+                for metric, value in summary.items():
+                    row[f"{metric}_mean"] = value.mean
+                    row[f"{metric}_sd"] = value.sd
+                rows.append(row)
+        return rows

@@ -1,0 +1,67 @@
+"""The one place where the scenario seed ranges of the project are written down.
+
+Every scenario seed is a non-negative integer passed to ``generate_scenario`` (``np.random.default_rng(seed)``).
+The ranges below are disjoint, so no test scenario can coincide with a scenario seen in training or in the
+evolution of the risk function:
+
+============================  ==========================  ====================================================
+use                           range (half-open)            notes
+============================  ==========================  ====================================================
+training scenario streams     ``[0, 1_000_000)``           master seeds of ``MultiRobotVecEnv``/``BatchedWorld``
+evolution (fitness episodes)  ``[1_000_000, 2_000_000)``   the risk-level function's evolutionary search
+evaluation protocols          ``[2_000_000, 2**31)``       ``zoo_configs/eval/*.yml``; blocks listed below
+============================  ==========================  ====================================================
+
+Training worlds draw from ``SeedSequence(master).spawn(...)`` children, whose spawn keys differ from the plain
+``SeedSequence(seed)`` that an explicit scenario seed gives, so even equal integers would not give equal streams;
+the ranges keep the integers apart as well, which is what a reader checks.
+
+Evaluation blocks: each protocol owns a block of 100,000 seeds and each of its conditions a sub-block of 1,000
+(``block + 1000 * robots``), so a condition can grow to 1,000 trials without touching another.
+"""
+
+from __future__ import annotations
+
+#: Master seeds of training scenario streams.
+TRAINING_SEEDS = range(0, 1_000_000)
+#: Seeds of the episodes used to score candidates in the risk-function evolution.
+EVOLUTION_SEEDS = range(1_000_000, 2_000_000)
+#: Seeds of evaluation protocols (held-out test scenarios).
+EVALUATION_SEEDS = range(2_000_000, 2**31)
+
+#: First seed of each shipped protocol's block.
+MARITIME_BLOCK = 2_100_000
+TERRESTRIAL_BLOCK = 2_200_000
+QUICK_BLOCK = 2_900_000
+#: Seeds reserved per condition inside a block.
+CONDITION_BLOCK = 1_000
+
+#: Ranges an evaluation seed must not fall into, with their names (for error messages).
+RESERVED_SEEDS: dict[str, range] = {"training": TRAINING_SEEDS, "evolution": EVOLUTION_SEEDS}
+
+
+def condition_seeds(block: int, robots: int, trials: int) -> range:
+    """
+    The seed range of a condition of a shipped protocol.
+
+    :param block: First seed of the protocol's block (e.g. :data:`MARITIME_BLOCK`).
+    :param robots: Number of robots of the condition (selects the sub-block).
+    :param trials: Number of seeds wanted (at most :data:`CONDITION_BLOCK`).
+    :return: ``range(block + 1000 * robots, block + 1000 * robots + trials)``.
+    """
+    if not 0 < trials <= CONDITION_BLOCK:
+        raise ValueError(f"trials must be in [1, {CONDITION_BLOCK}], got {trials}")
+    start = block + CONDITION_BLOCK * robots
+    return range(start, start + trials)
+
+
+def reserved_overlap(seeds: range) -> str | None:
+    """
+    Name of the reserved range (training or evolution) that ``seeds`` overlaps, or ``None``.
+
+    :param seeds: A candidate range of evaluation seeds.
+    """
+    for name, reserved in RESERVED_SEEDS.items():
+        if seeds.start < reserved.stop and reserved.start < seeds.stop:
+            return name
+    return None

@@ -1,0 +1,92 @@
+import csv
+import json
+
+import numpy as np
+from PIL import Image
+
+from sb3_guider.cli import main
+from sb3_guider.evaluation import EvaluationResults, MethodSpec, Summary, evaluate, markdown_table, write_report
+from sb3_guider.evaluation.report import _ranks, format_summary
+from tests.evaluation.helpers import tiny_protocol, tiny_protocol_dict
+
+
+def test_cells_are_formatted_like_the_paper():
+    assert format_summary("tsr", Summary(0.722, 0.0, 1)) == "72.20%"
+    assert format_summary("tsr", Summary(0.722, 0.013, 5)) == "72.20 ± 1.30%"
+    assert format_summary("act", Summary(28.534, 0.0, 1)) == "28.53"
+    assert format_summary("ec", Summary(float("nan"), float("nan"), 0)) == "–"
+
+
+def test_ranking_is_direction_aware_and_ties_share_a_mark():
+    values = [Summary(v, 0.0, 1) for v in (0.5, 0.9, 0.7, 0.9)]
+    assert _ranks("tsr", values) == [2, 0, 1, 0]  # higher is better
+    assert _ranks("cr", values) == [0, 2, 1, 2]  # lower is better
+
+
+def test_report_files_and_figures(tmp_path):
+    protocol = tiny_protocol().with_trials(2)
+    results = evaluate(["iapf", "rvo", MethodSpec("iapf", {"k_rep": 50.0}, label="weak-iapf")], protocol, progress=False)
+    assert isinstance(results, EvaluationResults)
+    table = markdown_table(results)
+    assert table.startswith("| Method | TSR ↑ | ISR ↑ | CR ↓ | ACT(s) ↓ | EC ↓ | Time(ms) ↓ |")
+    assert "**" in table and "<u>" in table
+    paths = write_report(results, tmp_path, trajectories=("robots=3", 1))
+    rows = list(csv.DictReader(paths["episodes"].open()))
+    assert len(rows) == 3 * 2 * 2
+    conditions = list(csv.DictReader(paths["conditions"].open()))
+    assert {r["condition"] for r in conditions} == {"robots=2", "robots=3", "all"}
+    payload = json.loads(paths["json"].read_text())
+    assert payload["complete"] and len(payload["episodes"]) == 12
+    assert "## robots=3" in paths["markdown"].read_text()
+    for key in ("fig5", "fig7"):
+        image = np.asarray(Image.open(paths[key]))
+        assert image.ndim == 3 and image.shape[1] > image.shape[0]  # panels side by side
+
+
+def test_cli_evaluate_writes_everything_and_resumes(tmp_path, capsys):
+    import yaml
+
+    protocol_file = tmp_path / "tiny.yml"
+    protocol_file.write_text(yaml.safe_dump(tiny_protocol_dict()))
+    out = tmp_path / "out"
+    argv = ["evaluate", "--methods", "iapf", "--protocol", str(protocol_file), "--trials", "2", "--out", str(out)]
+    assert main([*argv, "--no-progress", "--trajectories", "robots=2:0"]) == 0
+    printed = capsys.readouterr().out
+    assert "| iapf |" in printed
+    for name in ("results.jsonl", "episodes.csv", "conditions.csv", "results.json", "table.md", "fig5_metrics.png",
+                 "fig7_trajectories.png"):  # fmt: skip
+        assert (out / name).exists(), name
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert main([*argv, "--no-progress", "--no-trajectories"]) == 0  # a rerun finds everything done
+    assert (out / "results.jsonl").read_text().splitlines() == lines
+
+
+def test_cli_reports_bad_protocols_before_any_work(tmp_path, capsys):
+    import yaml
+
+    protocol_file = tmp_path / "bad.yml"
+    protocol_file.write_text(yaml.safe_dump(tiny_protocol_dict(speed=3)))
+    out = tmp_path / "out"
+    assert main(["evaluate", "--methods", "iapf", "--protocol", str(protocol_file), "--out", str(out)]) == 2
+    assert "unknown key(s) ['speed']" in capsys.readouterr().err
+    assert not out.exists()
+    assert main(["evaluate", "--methods", "iapf", "--protocol", str(tmp_path / "missing.yml")]) == 2
+    assert "missing.yml not found" in capsys.readouterr().err
+    good = tmp_path / "good.yml"
+    good.write_text(yaml.safe_dump(tiny_protocol_dict()))
+    assert main(["evaluate", "--methods", "nope", "--protocol", str(good), "--out", str(out)]) == 2
+    assert "unknown method 'nope'" in capsys.readouterr().err
+    assert not (out / "results.jsonl").exists()
+
+
+def test_cli_method_json(tmp_path, capsys):
+    import yaml
+
+    protocol_file = tmp_path / "tiny.yml"
+    protocol_file.write_text(yaml.safe_dump(tiny_protocol_dict()))
+    spec = '{"name": "iapf", "label": "IAPF", "seed": 3}'
+    argv = ["evaluate", "--method-json", spec, "--protocol", str(protocol_file), "--trials", "1", "--out", str(tmp_path / "o")]
+    assert main([*argv, "--no-progress", "--no-trajectories"]) == 0
+    assert "| IAPF |" in capsys.readouterr().out
+    assert main(["evaluate", "--method-json", "{bad", "--protocol", str(protocol_file)]) == 2
+    assert "not valid JSON" in capsys.readouterr().err

@@ -1,0 +1,101 @@
+import dataclasses
+import json
+
+import pytest
+
+from sb3_guider.evaluation import (
+    RESULTS_FILE,
+    MethodSpec,
+    evaluate,
+    markdown_table,
+    read_results,
+    register_method,
+    registered_methods,
+    work_units,
+)
+from sb3_guider.evaluation.metrics import DETERMINISTIC_METRICS
+from tests.evaluation import helpers
+from tests.evaluation.helpers import tiny_protocol
+
+register_method("counting_iapf", helpers.counting_iapf, overwrite=True)
+
+
+def without_timing(results):
+    return [dataclasses.replace(e, predict_seconds=0.0) for e in results.episodes]
+
+
+def test_every_method_sees_the_identical_scenarios():
+    results = evaluate(["iapf", "rvo"], tiny_protocol(), progress=False)
+    by_method = {}
+    for e in results.episodes:
+        by_method.setdefault(e.label, []).append((e.condition, e.trial, e.scenario_seed))
+    assert by_method["iapf"] == by_method["rvo"]
+    assert len(by_method["iapf"]) == 6
+
+
+def test_results_do_not_depend_on_worker_count_or_chunking():
+    protocol = tiny_protocol()
+    one = evaluate(["iapf", "rvo"], protocol, workers=1, chunk_size=3, progress=False)
+    two = evaluate(["iapf", "rvo"], protocol, workers=2, chunk_size=1, progress=False)
+    assert without_timing(one) == without_timing(two)
+    assert markdown_table(one, metrics=DETERMINISTIC_METRICS) == markdown_table(two, metrics=DETERMINISTIC_METRICS)
+    assert all(e.predict_seconds > 0 for e in two.episodes)  # the workers measured their predict calls
+
+
+def test_resume_after_an_interrupted_run_repeats_no_work(tmp_path):
+    protocol = tiny_protocol()
+    spec = MethodSpec("counting_iapf", label="IAPF")
+    n_units = len(work_units([spec], protocol, chunk_size=2))  # 2 conditions x chunks of (2, 1) trials
+    assert n_units == 4
+
+    helpers.CALLS.clear()
+    partial = evaluate([spec], protocol, out=tmp_path, chunk_size=2, progress=False, max_units=3)  # "interrupted"
+    assert not partial.complete and len(helpers.CALLS) == 3
+    assert len((tmp_path / RESULTS_FILE).read_text().splitlines()) == 3
+    with (tmp_path / RESULTS_FILE).open("a") as handle:
+        handle.write('{"key": "cut off in the mid')  # a crash while writing leaves a partial line
+
+    helpers.CALLS.clear()
+    with pytest.warns(UserWarning, match="ignoring an unreadable line"):
+        resumed = evaluate([spec], protocol, out=tmp_path, chunk_size=2, progress=False)
+    assert resumed.complete and len(helpers.CALLS) == 1  # only the missing unit ran
+
+    helpers.CALLS.clear()
+    with pytest.warns(UserWarning, match="unreadable line"):
+        again = evaluate([spec], protocol, out=tmp_path, chunk_size=2, progress=False)
+    assert helpers.CALLS == []  # everything was there
+    with pytest.warns(UserWarning, match="unreadable line"):
+        assert len(read_results(tmp_path / RESULTS_FILE)) == 4
+
+    clean = evaluate([spec], protocol, out=tmp_path / "clean", chunk_size=2, progress=False)
+    assert without_timing(resumed) == without_timing(clean) == without_timing(again)
+    assert markdown_table(resumed, metrics=DETERMINISTIC_METRICS) == markdown_table(clean, metrics=DETERMINISTIC_METRICS)
+
+
+def test_seeds_of_one_label_give_mean_and_sd(tmp_path):
+    specs = [MethodSpec("iapf", label="IAPF", seed=0), MethodSpec("iapf", {"k_rep": 800.0}, label="IAPF", seed=1)]
+    results = evaluate(specs, tiny_protocol().with_trials(2), progress=False)
+    summary = results.summary("IAPF")
+    assert summary["tsr"].n == 2
+    assert results.labels == ["IAPF"]
+    assert " ± " in markdown_table(results)
+
+
+def test_bad_methods_fail_before_any_work(tmp_path):
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        evaluate(["nope"], tiny_protocol(), out=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="same method spec is given twice"):
+        evaluate(["iapf", "iapf"], tiny_protocol(), out=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="already registered"):
+        register_method("iapf", helpers.counting_iapf)
+    with pytest.raises(ValueError, match="JSON-serialisable"):
+        MethodSpec("iapf", {"layout": object()})
+    assert not (tmp_path / RESULTS_FILE).exists()
+    assert {"iapf", "rvo"} <= set(registered_methods())
+
+
+def test_results_file_lines_name_their_unit(tmp_path):
+    evaluate(["iapf"], tiny_protocol().with_trials(1), out=tmp_path, progress=False)
+    entries = [json.loads(line) for line in (tmp_path / RESULTS_FILE).read_text().splitlines()]
+    assert [e["condition"] for e in entries] == ["robots=2", "robots=3"]
+    assert all(e["method"]["name"] == "iapf" and len(e["episodes"]) == 1 for e in entries)
