@@ -23,6 +23,9 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from sb3_guider.baselines import IAPFController, RVOController
+from sb3_guider.common.risk import ConstantRisk, RiskAdapter
+from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk
+from sb3_guider.iqn import IQN
 
 
 @runtime_checkable
@@ -151,5 +154,63 @@ def make_rvo(**kwargs: Any) -> RVOController:
     return RVOController(**kwargs)
 
 
+class RiskAdaptedModel:
+    """
+    A trained distributional model (IQN, IEQN) acting deterministically on CVaR with an optional risk adapter.
+
+    It has ``reset``, so the harness passes every robot's row in robot order and resets the adapter's per-robot
+    state at each episode start (ART-IQN's forecaster needs both).
+
+    :param model: A loaded SB3 model whose policy accepts a ``risk_adapter`` (``sb3_guider.IQN``).
+    :param risk_adapter: The adapter, or ``None`` for a constant level set on the policy (risk-neutral by default).
+    """
+
+    def __init__(self, model: Any, risk_adapter: RiskAdapter | None = None) -> None:
+        self.model = model
+        self.risk_adapter = risk_adapter
+        model.policy.risk_adapter = risk_adapter
+
+    def reset(self, slot_mask: np.ndarray) -> None:
+        """Start new episodes in the adapter's slots."""
+        if self.risk_adapter is not None:
+            self.risk_adapter.reset(slot_mask)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Deterministic actions (midpoint fractions, no exploration) for every row."""
+        return self.model.predict(observation, state, None, deterministic=True)
+
+
+def _load_iqn(checkpoint: str, device: str = "cpu") -> IQN:
+    return IQN.load(checkpoint, device=device)
+
+
+def make_iqn(checkpoint: str, alpha: float = 1.0, device: str = "cpu") -> RiskAdaptedModel:
+    """Factory of IQN acting on CVaR at a constant ``alpha`` (1 = risk-neutral, the paper's IQN baseline)."""
+    return RiskAdaptedModel(_load_iqn(checkpoint, device), ConstantRisk(alpha))
+
+
+def make_ada_iqn(checkpoint: str, threshold: float = 10.0, device: str = "cpu") -> RiskAdaptedModel:
+    """Factory of Ada-IQN: the IQN checkpoint with the distance-scheduled CVaR level of Lin et al."""
+    return RiskAdaptedModel(_load_iqn(checkpoint, device), AdaRisk(threshold=threshold))
+
+
+def make_art_iqn(
+    checkpoint: str, normalize_feedback: bool = False, warmup_steps: int = 0, device: str = "cpu"
+) -> RiskAdaptedModel:
+    """Factory of ART-IQN: the IQN checkpoint with the EWAF risk forecaster (faithful variant by default)."""
+    return RiskAdaptedModel(
+        _load_iqn(checkpoint, device), ARTRisk(normalize_feedback=normalize_feedback, warmup_steps=warmup_steps)
+    )
+
+
 register_method("iapf", make_iapf)
 register_method("rvo", make_rvo)
+register_method("iqn", make_iqn)
+register_method("ada-iqn", make_ada_iqn)
+register_method("art-iqn", make_art_iqn)

@@ -1,0 +1,47 @@
+"""IQN-family methods assembled by name from a checkpoint and a risk adapter, through the harness."""
+
+import numpy as np
+
+from guider_envs import ScenarioConfig
+from sb3_guider import IQN, MultiRobotReplayBuffer, MultiRobotVecEnv
+from sb3_guider.common.risk_adapters import ARTRisk
+from sb3_guider.evaluation import MethodSpec, evaluate
+from sb3_guider.evaluation.methods import method_factory
+
+from .helpers import tiny_protocol
+
+
+def trained_checkpoint(tmp_path) -> str:
+    venv = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3, n_obstacles=2, n_vortices=2), n_worlds=2, seed=0)
+    model = IQN("MultiRobotPolicy", venv, replay_buffer_class=MultiRobotReplayBuffer, learning_starts=100, seed=0)
+    model.learn(300)
+    path = str(tmp_path / "iqn.zip")
+    model.save(path)
+    return path
+
+
+def test_iqn_family_is_evaluated_on_identical_scenarios(tmp_path):
+    checkpoint = trained_checkpoint(tmp_path)
+    specs = [MethodSpec(name, {"checkpoint": checkpoint}) for name in ("iqn", "ada-iqn", "art-iqn")]
+    results = evaluate(specs, tiny_protocol(), workers=1, progress=False)
+    seeds = {
+        spec.display: sorted((e.condition, e.scenario_seed) for e in results.episodes if e.label == spec.display)
+        for spec in specs
+    }
+    assert seeds["iqn"] == seeds["ada-iqn"] == seeds["art-iqn"] and len(seeds["iqn"]) == 6
+    for label in ("iqn", "ada-iqn", "art-iqn"):
+        summary = results.summary(label)
+        assert 0.0 <= summary["cr"].mean <= 1.0 and summary["time_ms"].mean > 0
+
+
+def test_art_iqn_method_resets_its_forecaster_per_episode(tmp_path):
+    method = method_factory("art-iqn")(checkpoint=trained_checkpoint(tmp_path))
+    assert isinstance(method.risk_adapter, ARTRisk)
+    obs = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=1, seed=1).reset()
+    method.reset(np.ones(3, dtype=bool))
+    for _ in range(3):
+        actions, _ = method.predict(obs)
+        assert actions.shape == (3,)
+    assert method.risk_adapter._steps.tolist() == [3, 3, 3]
+    method.reset(np.ones(3, dtype=bool))
+    assert method.risk_adapter._steps.tolist() == [0, 0, 0]
