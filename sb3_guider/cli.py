@@ -17,6 +17,7 @@ from typing import Any
 from guider_envs import BatchedWorld, ScenarioConfig, ScenarioError, resolve_world
 from guider_envs.rendering import rollout_frames, save_episode
 from guider_envs.scripted import steer_to_goal
+from sb3_guider.evolution.cli import add_evolve_parser
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -118,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--method-json",
         action="append",
-        help='a method spec as JSON, e.g. \'{"name": "iqn", "kwargs": {"path": "m.zip"}, "label": "IQN", "seed": 0}\'; '
+        help='a method spec as JSON, e.g. \'{"name": "iqn", "kwargs": {"checkpoint": "m.zip"}, "label": "IQN", "seed": 0}\'; '
         "repeat it, one per training seed with a common label, for mean ± SD",
     )
     ev.add_argument("--protocol", required=True, help="protocol YAML, e.g. zoo_configs/eval/maritime.yml")
@@ -130,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-trajectories", action="store_true", help="skip the Figure-7 panel")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=_evaluate)
+
+    add_evolve_parser(sub)
     return parser
 
 

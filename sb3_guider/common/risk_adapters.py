@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -90,25 +91,27 @@ class FunctionRisk:
         self.physics = physics
 
     @classmethod
-    def from_file(cls, path: str | Path, name: str = "risk_alpha", *, trusted: bool = False, **kwargs: object) -> FunctionRisk:
+    def from_file(cls, path: str | Path, name: str = "risk_alpha", *, trusted: bool = False, **kwargs: Any) -> FunctionRisk:
         """
         Load ``def <name>(s) -> float`` from a Python file, with ``math`` provided as a global.
 
-        Generated programs are untrusted: until they have passed the evolution sandbox's validation, loading one
-        executes arbitrary code, so this refuses unless ``trusted=True`` says the file was written or vetted by you.
+        By default the file is untrusted (an evolved or generated program): it must pass the evolution sandbox's
+        validation (:func:`sb3_guider.evolution.load_validated`) and is compiled with the restricted compiler.
+        ``trusted=True`` executes a file you wrote yourself as plain Python (any function name).
         """
         if not trusted:
-            raise PermissionError(
-                f"refusing to execute {path}: pass trusted=True for a file you wrote or vetted "
-                "(evolved programs must pass the evolution sandbox's validation first)"
-            )
+            if name != "risk_alpha":
+                raise ValueError("untrusted programs must define risk_alpha(s); pass trusted=True for other names")
+            from sb3_guider.evolution import load_validated  # the evolution package imports this module
+
+            return load_validated(Path(path), **kwargs)
         source = Path(path).read_text()
         namespace: dict[str, object] = {"math": math}
         exec(compile(source, str(path), "exec"), namespace)
         fn = namespace.get(name)
         if not callable(fn):
             raise ValueError(f"{path} defines no function {name!r}")
-        return cls(fn, **kwargs)  # type: ignore[arg-type]
+        return cls(fn, **kwargs)
 
     def reset(self, slot_mask: np.ndarray) -> None:
         """Stateless: nothing to reset."""

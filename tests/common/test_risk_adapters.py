@@ -56,15 +56,19 @@ def test_function_risk_calls_the_function_on_active_slots_only():
     assert len(calls) == 2
 
 
-def test_function_risk_rejects_non_finite_output_and_untrusted_files(tmp_path):
+def test_function_risk_rejects_non_finite_output_and_validates_untrusted_files(tmp_path):
     with pytest.raises(ValueError, match="nan"):
         FunctionRisk(lambda s: float("nan")).alpha(obs_with()[None])
     path = tmp_path / "policy.py"
     path.write_text("def risk_alpha(s):\n    return min(1.0, s.goal_distance / math.e / 10)\n")
-    with pytest.raises(PermissionError, match="trusted"):
-        FunctionRisk.from_file(path)
-    adapter = FunctionRisk.from_file(path, trusted=True)
+    adapter = FunctionRisk.from_file(path)  # untrusted: validated in the sandbox, then compiled restricted
     assert adapter.alpha(obs_with()[None])[0] == pytest.approx(20 / np.e / 10, rel=1e-6)
+    hostile = tmp_path / "hostile.py"
+    hostile.write_text("import os\ndef risk_alpha(s):\n    return 1.0\n")
+    with pytest.raises(ValueError, match="import"):
+        FunctionRisk.from_file(hostile)
+    trusted = FunctionRisk.from_file(hostile, trusted=True)  # your own file runs as plain Python
+    assert trusted.alpha(obs_with()[None])[0] == 1.0
     with pytest.raises(ValueError, match="no function"):
         FunctionRisk.from_file(path, name="other", trusted=True)
 
