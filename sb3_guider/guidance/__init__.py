@@ -1,0 +1,82 @@
+"""GUIDER guidance: snapshots, teachers (planner, LLM), the label store, the Policy Guidance Model and its gating.
+
+Offline pipeline: :func:`collect_snapshots` -> :func:`label_snapshots` (a :class:`Teacher` into a :class:`LabelStore`)
+-> :func:`train_pgm` -> :func:`validate_pgm`. Online primitives: :class:`UncertaintyTrigger`, :func:`linear_lambda`,
+:func:`mix_q` (Eq. 4), and :meth:`PolicyGuidanceModel.guidance` (the gated prior).
+"""
+
+from sb3_guider.guidance.llm import LLMConfig, LLMTeacher, PromptTemplate, parse_reply
+from sb3_guider.guidance.mixing import UncertaintyTrigger, linear_lambda, mix_q
+from sb3_guider.guidance.pgm import (
+    BRANCH_COARSE,
+    BRANCH_FINE,
+    BRANCH_NONE,
+    NumpyPGM,
+    PGMConfig,
+    PolicyGuidanceModel,
+    TrainConfig,
+    coarse_broadcast,
+    dual_confidence_gate,
+    pgm_loss,
+    plot_reliability,
+    time_inference,
+    train_pgm,
+    validate_pgm,
+)
+from sb3_guider.guidance.planner import PlannerConfig, PlannerTeacher
+from sb3_guider.guidance.snapshots import (
+    RandomPolicy,
+    Snapshot,
+    collect_snapshots,
+    drive_fleet,
+    load_snapshots,
+    make_behaviour,
+    save_snapshots,
+    snapshot_key,
+)
+from sb3_guider.guidance.store import LabelledSet, LabelStore, label_snapshots
+from sb3_guider.guidance.teacher import COARSE_GROUPS, COARSE_NAMES, FINE_TO_COARSE, Label, LabelFailure, Teacher, action_name
+
+__all__ = [
+    "BRANCH_COARSE",
+    "BRANCH_FINE",
+    "BRANCH_NONE",
+    "COARSE_GROUPS",
+    "COARSE_NAMES",
+    "FINE_TO_COARSE",
+    "LLMConfig",
+    "LLMTeacher",
+    "Label",
+    "LabelFailure",
+    "LabelStore",
+    "LabelledSet",
+    "NumpyPGM",
+    "PGMConfig",
+    "PlannerConfig",
+    "PlannerTeacher",
+    "PolicyGuidanceModel",
+    "PromptTemplate",
+    "RandomPolicy",
+    "Snapshot",
+    "Teacher",
+    "TrainConfig",
+    "UncertaintyTrigger",
+    "action_name",
+    "coarse_broadcast",
+    "collect_snapshots",
+    "drive_fleet",
+    "dual_confidence_gate",
+    "label_snapshots",
+    "linear_lambda",
+    "load_snapshots",
+    "make_behaviour",
+    "mix_q",
+    "parse_reply",
+    "pgm_loss",
+    "plot_reliability",
+    "save_snapshots",
+    "snapshot_key",
+    "time_inference",
+    "train_pgm",
+    "validate_pgm",
+]

@@ -1,0 +1,654 @@
+"""Policy Guidance Model (GUIDER Fig. 3): a small transformer over entity tokens with a fine and a coarse head.
+
+Tokens: one *self* token (goal and own velocity), one per obstacle slot and one per robot slot; padding slots are
+masked out of attention. The encoder output of the self token feeds two softmax heads: ``p_fine`` over the 9 actions
+and ``p_coarse`` over the 3 lateral classes (Right, Straight, Left). :func:`dual_confidence_gate` turns them into the
+guidance prior of Eq. 3 (fine if ``max p_fine >= tau_f``, else the coarse broadcast if ``max p_coarse >= tau_c``,
+else zero). One file, nanoGPT style: config, model, loss, training, validation.
+
+Loss ("dynamic confidence"): for a label with teacher confidence ``c`` and lateral-class confidence ``c_lat``
+(``c_lat = c`` when the teacher gives none), ``w_f = max(c, w_min)`` and ``w_c = max(c_lat, w_min)``;
+``L = sum_i [w_f,i CE(p_fine,i, a_i) + coarse_weight * w_c,i CE(p_coarse,i, lat(a_i))] / sum_i w_f,i``.
+Confident labels dominate; a label whose throttle is a coin flip but whose turn is clear still teaches the coarse
+head. ``w_min`` (default 0.05) keeps low-confidence labels from vanishing entirely.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from torch import nn
+from torch.nn import functional as F
+
+from sb3_guider.guidance.teacher import COARSE_GROUPS, FINE_TO_COARSE, N_COARSE, N_FINE
+
+#: ``branch`` values of :func:`dual_confidence_gate`.
+BRANCH_FINE, BRANCH_COARSE, BRANCH_NONE = 0, 1, 2
+PGM_FORMAT = "sb3_guider.pgm/1"
+
+
+@dataclass(frozen=True)
+class PGMConfig:
+    """
+    Architecture, gating and loss settings of the PGM (saved with its weights).
+
+    :param n_obstacle_slots: Obstacle slots of the observation.
+    :param n_robot_slots: Robot slots of the observation.
+    :param d_model: Token width.
+    :param n_heads: Attention heads.
+    :param n_layers: Encoder layers.
+    :param d_ff: Feed-forward width.
+    :param dropout: Dropout in the encoder (training only).
+    :param tau_fine: Fine-head acceptance threshold ``tau_f``.
+    :param tau_coarse: Coarse-head acceptance threshold ``tau_c``.
+    :param distance_scale: Metres per unit of the position features (the sensor range).
+    :param speed_scale: m/s per unit of the velocity features.
+    :param coarse_weight: Weight of the coarse-head loss.
+    :param min_weight: Floor ``w_min`` of the per-label confidence weights.
+    """
+
+    n_obstacle_slots: int = 5
+    n_robot_slots: int = 5
+    d_model: int = 64
+    n_heads: int = 4
+    n_layers: int = 2
+    d_ff: int = 128
+    dropout: float = 0.0
+    tau_fine: float = 0.8
+    tau_coarse: float = 0.8
+    distance_scale: float = 15.0
+    speed_scale: float = 2.0
+    coarse_weight: float = 1.0
+    min_weight: float = 0.05
+
+    @property
+    def obs_size(self) -> int:
+        """Length of the ego observation."""
+        return 4 + 3 * self.n_obstacle_slots + 4 * self.n_robot_slots
+
+
+#: Token features: self ``[gx, gy, vx, vy, log-distance, dir_x, dir_y]``, obstacle ``[x, y, r]``, robot
+#: ``[x, y, vx, vy]`` (positions over ``distance_scale``, velocities over ``speed_scale``), zero-filled to 7 columns.
+TOKEN_FEATURES = 7
+
+
+def _token_index(cfg: PGMConfig) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Gather map from the augmented observation ``[obs, log-distance, dir_x, dir_y, 0]`` to token features.
+
+    :return: ``index (T, TOKEN_FEATURES)`` into the augmented vector and ``type (T,)`` (0 self, 1 obstacle, 2 robot).
+    """
+    n = cfg.obs_size
+    zero = n + 3
+    rows = [[0, 1, 2, 3, n, n + 1, n + 2]]
+    types = [0]
+    for i in range(cfg.n_obstacle_slots):
+        b = 4 + 3 * i
+        rows.append([b, b + 1, b + 2] + [zero] * (TOKEN_FEATURES - 3))
+        types.append(1)
+    base = 4 + 3 * cfg.n_obstacle_slots
+    for i in range(cfg.n_robot_slots):
+        b = base + 4 * i
+        rows.append([b, b + 1, b + 2, b + 3] + [zero] * (TOKEN_FEATURES - 4))
+        types.append(2)
+    return np.asarray(rows, dtype=np.int64), np.asarray(types, dtype=np.int64)
+
+
+def _feature_scale(cfg: PGMConfig) -> np.ndarray:
+    """Per-entry scale ``(obs_size,)``: positions over ``distance_scale``, velocities over ``speed_scale``."""
+    scale = np.full(cfg.obs_size, 1.0 / cfg.distance_scale, dtype=np.float32)
+    scale[2:4] = 1.0 / cfg.speed_scale
+    base = 4 + 3 * cfg.n_obstacle_slots
+    scale[4 + 2 : base : 3] = 1.0  # obstacle radii stay in metres (they are ~1)
+    for i in range(cfg.n_robot_slots):
+        scale[base + 4 * i + 2 : base + 4 * i + 4] = 1.0 / cfg.speed_scale
+    return scale
+
+
+class EncoderBlock(nn.Module):
+    """
+    Pre-norm transformer block with explicit attention (cheaper than ``nn.TransformerEncoderLayer`` for 11 tokens
+    on one CPU thread), GELU (tanh form).
+
+    :param d_model: Token width.
+    :param n_heads: Attention heads.
+    :param d_ff: Feed-forward width.
+    :param dropout: Dropout on the residual branches (training only).
+    """
+
+    def __init__(self, d_model: int, n_heads: int, d_ff: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        if d_model % n_heads:
+            raise ValueError(f"d_model={d_model} is not divisible by n_heads={n_heads}")
+        self.n_heads = n_heads
+        self.ln1 = nn.LayerNorm(d_model)
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.proj = nn.Linear(d_model, d_model)
+        self.ln2 = nn.LayerNorm(d_model)
+        self.fc1 = nn.Linear(d_model, d_ff)
+        self.fc2 = nn.Linear(d_ff, d_model)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: th.Tensor, mask_bias: th.Tensor, self_only: bool = False) -> th.Tensor:
+        """
+        :param x: ``(B, T, d)`` tokens.
+        :param mask_bias: ``(B, 1, 1, T)`` additive attention bias (``-inf`` on padding).
+        :param self_only: Only compute the output of token 0 (the last block: the heads read nothing else).
+        :return: ``(B, T, d)``, or ``(B, 1, d)`` with ``self_only``.
+        """
+        b, t, d = x.shape
+        h, hd = self.n_heads, d // self.n_heads
+        qkv = self.qkv(self.ln1(x)).view(b, t, 3, h, hd)
+        q = qkv[:, :1, 0] if self_only else qkv[:, :, 0]  # (B, Tq, H, hd)
+        k, v = qkv[:, :, 1].transpose(1, 2), qkv[:, :, 2].transpose(1, 2)  # (B, H, T, hd)
+        att = (q.transpose(1, 2) @ k.transpose(-1, -2)) * hd**-0.5 + mask_bias  # (B, H, Tq, T)
+        y = (att.softmax(dim=-1) @ v).transpose(1, 2).reshape(b, q.shape[1], d)  # (B, Tq, d)
+        x = (x[:, :1] if self_only else x) + self.drop(self.proj(y))
+        return x + self.drop(self.fc2(F.gelu(self.fc1(self.ln2(x)), approximate="tanh")))
+
+
+class PolicyGuidanceModel(nn.Module):
+    """
+    The PGM: entity tokenizer, shared transformer encoder, fine head (9) and coarse head (3).
+
+    :param config: Architecture and gating settings.
+    """
+
+    token_index: th.Tensor
+    token_type: th.Tensor
+    feature_scale: th.Tensor
+    slot_x: th.Tensor
+    fine_to_coarse: th.Tensor
+
+    def __init__(self, config: PGMConfig | None = None) -> None:
+        super().__init__()
+        self.config = config if config is not None else PGMConfig()
+        cfg = self.config
+        index, types = _token_index(cfg)
+        self.n_tokens = len(types)
+        # one embedding per entity type, shared by its slots: the token type is carried by which projection made it
+        self.type_weight = nn.Parameter(th.randn(3, TOKEN_FEATURES, cfg.d_model) * TOKEN_FEATURES**-0.5)
+        self.type_bias = nn.Parameter(th.zeros(3, cfg.d_model))
+        self.blocks = nn.ModuleList(EncoderBlock(cfg.d_model, cfg.n_heads, cfg.d_ff, cfg.dropout) for _ in range(cfg.n_layers))
+        self.norm = nn.LayerNorm(cfg.d_model)
+        self.fine_head = nn.Linear(cfg.d_model, N_FINE)
+        self.coarse_head = nn.Linear(cfg.d_model, N_COARSE)
+        self.register_buffer("token_index", th.as_tensor(index), persistent=False)  # (T, F)
+        self.register_buffer("token_type", th.as_tensor(types), persistent=False)  # (T,)
+        self.register_buffer("feature_scale", th.as_tensor(_feature_scale(cfg)), persistent=False)  # (obs_size,)
+        slot_x = np.concatenate(
+            [4 + 3 * np.arange(cfg.n_obstacle_slots), 4 + 3 * cfg.n_obstacle_slots + 4 * np.arange(cfg.n_robot_slots)]
+        )
+        self.register_buffer("slot_x", th.as_tensor(slot_x), persistent=False)  # (O + R,) x column of each slot
+        self.register_buffer("fine_to_coarse", th.as_tensor(FINE_TO_COARSE), persistent=False)
+
+    # ------------------------------------------------------------------ forward
+
+    def tokenize(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Entity tokens and padding mask.
+
+        :param obs: ``(B, obs_size)`` ego observations.
+        :return: ``tokens (B, T, d_model)`` with ``T = 1 + O + R`` and ``padding (B, T)`` (True = ignore).
+        """
+        b = obs.shape[0]
+        goal_dist = obs[:, 0:2].norm(dim=-1, keepdim=True)  # (B, 1)
+        # far goals matter mostly by direction: a compressed distance and the unit vector
+        extra = th.cat(
+            [th.log1p(goal_dist) / math.log1p(50.0), obs[:, 0:2] / goal_dist.clamp_min(1e-6), goal_dist * 0], dim=-1
+        )
+        aug = th.cat([obs * self.feature_scale, extra], dim=-1)  # (B, obs_size + 4)
+        feats = aug[:, self.token_index]  # (B, T, F)
+        weight = self.type_weight[self.token_type]  # (T, F, d)
+        tokens = th.einsum("btf,tfd->btd", feats, weight) + self.type_bias[self.token_type]  # (B, T, d)
+        xy = th.stack([obs[:, self.slot_x], obs[:, self.slot_x + 1]], dim=-1).abs()  # (B, O + R, 2)
+        pad = (xy < 1e-3).all(dim=-1)  # (B, O + R)
+        padding = th.cat([th.zeros(b, 1, dtype=th.bool, device=obs.device), pad], dim=1)  # self token never padded
+        return tokens, padding
+
+    def forward(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Logits of both heads.
+
+        :param obs: ``(B, obs_size)``.
+        :return: ``fine_logits (B, 9)``, ``coarse_logits (B, 3)``.
+        """
+        x, padding = self.tokenize(obs)
+        # the self token is never padded, so no attention row is fully masked (no NaN)
+        mask_bias = th.zeros(padding.shape, dtype=x.dtype, device=x.device).masked_fill(padding, -math.inf)[:, None, None, :]
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            x = block(x, mask_bias, self_only=i == last)
+        h = self.norm(x[:, 0])  # (B, d): the self token has read the scene
+        return self.fine_head(h), self.coarse_head(h)
+
+    @th.no_grad()
+    def probabilities(self, obs: np.ndarray | th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``p_fine (B, 9)`` and ``p_coarse (B, 3)`` for ``(B, obs_size)`` (or one ``(obs_size,)``) observations."""
+        x = th.as_tensor(obs, dtype=th.float32).reshape(-1, self.config.obs_size)
+        fine, coarse = self(x)
+        return fine.softmax(-1), coarse.softmax(-1)
+
+    def guidance(
+        self, obs: np.ndarray | th.Tensor, tau_fine: float | None = None, tau_coarse: float | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Gated prior ``p~_PGM (B, 9)`` and branch ``(B,)`` (:data:`BRANCH_FINE`, ``_COARSE``, ``_NONE``).
+
+        :param obs: Observations.
+        :param tau_fine: Override of ``config.tau_fine``.
+        :param tau_coarse: Override of ``config.tau_coarse``.
+        """
+        p_fine, p_coarse = self.probabilities(obs)
+        tf = self.config.tau_fine if tau_fine is None else tau_fine
+        tc = self.config.tau_coarse if tau_coarse is None else tau_coarse
+        return dual_confidence_gate(p_fine, p_coarse, tf, tc)
+
+    # ------------------------------------------------------------------ persistence
+
+    def save(self, path: str | Path) -> Path:
+        """Save config and weights as one file (``torch.save`` of plain types and tensors)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        th.save({"format": PGM_FORMAT, "config": asdict(self.config), "state_dict": self.state_dict()}, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> PolicyGuidanceModel:
+        """Load a model saved by :meth:`save` (``weights_only``: no code is unpickled). Returned in eval mode."""
+        data = th.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(data, dict) or data.get("format") != PGM_FORMAT:
+            raise ValueError(f"{path} is not a PGM file ({PGM_FORMAT})")
+        model = cls(PGMConfig(**data["config"]))
+        model.load_state_dict(data["state_dict"])
+        return model.eval()
+
+
+# ---------------------------------------------------------------------- gating (Eq. 3)
+
+
+def coarse_broadcast(p_coarse: th.Tensor) -> th.Tensor:
+    """
+    Eq. 3: ``p~(a) = p_coarse(c) / |G(c)|`` for every ``a in G(c)``.
+
+    :param p_coarse: ``(B, 3)`` class probabilities (Right, Straight, Left).
+    :return: ``(B, 9)``.
+    """
+    sizes = th.tensor([len(g) for g in COARSE_GROUPS], dtype=p_coarse.dtype, device=p_coarse.device)  # (3,)
+    index = th.as_tensor(FINE_TO_COARSE, device=p_coarse.device)  # (9,)
+    return (p_coarse / sizes)[:, index]
+
+
+def dual_confidence_gate(
+    p_fine: th.Tensor | np.ndarray, p_coarse: th.Tensor | np.ndarray, tau_fine: float, tau_coarse: float
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The dual-confidence cascade of Fig. 3.
+
+    :param p_fine: ``(B, 9)`` fine probabilities.
+    :param p_coarse: ``(B, 3)`` coarse probabilities.
+    :param tau_fine: Accept the fine distribution where ``max p_fine >= tau_fine``.
+    :param tau_coarse: Else accept the coarse broadcast (Eq. 3) where ``max p_coarse >= tau_coarse``; else zero.
+    :return: ``prior (B, 9)`` and ``branch (B,)`` int64.
+    """
+    pf = th.as_tensor(p_fine, dtype=th.float32)
+    pc = th.as_tensor(p_coarse, dtype=th.float32)
+    fine_ok = pf.max(dim=-1).values >= tau_fine  # (B,)
+    coarse_ok = ~fine_ok & (pc.max(dim=-1).values >= tau_coarse)
+    prior = th.where(fine_ok[:, None], pf, th.where(coarse_ok[:, None], coarse_broadcast(pc), th.zeros_like(pf)))
+    branch = th.full(fine_ok.shape, BRANCH_NONE, dtype=th.int64)
+    branch[coarse_ok] = BRANCH_COARSE
+    branch[fine_ok] = BRANCH_FINE
+    return prior, branch
+
+
+# ---------------------------------------------------------------------- training
+
+
+def pgm_loss(
+    model: PolicyGuidanceModel,
+    obs: th.Tensor,
+    actions: th.Tensor,
+    confidences: th.Tensor,
+    coarse_confidences: th.Tensor | None = None,
+) -> th.Tensor:
+    """
+    The confidence-weighted two-head loss (see the module docstring for the exact weighting).
+
+    :param model: The PGM.
+    :param obs: ``(B, obs_size)``.
+    :param actions: ``(B,)`` teacher fine actions.
+    :param confidences: ``(B,)`` teacher confidences ``c``.
+    :param coarse_confidences: ``(B,)`` lateral-class confidences ``c_lat`` (default ``c``).
+    """
+    cfg = model.config
+    fine_logits, coarse_logits = model(obs)
+    w_f = confidences.clamp(min=cfg.min_weight)  # (B,)
+    w_c = (confidences if coarse_confidences is None else coarse_confidences).clamp(min=cfg.min_weight)
+    ce_f = F.cross_entropy(fine_logits, actions, reduction="none")  # (B,)
+    ce_c = F.cross_entropy(coarse_logits, model.fine_to_coarse[actions], reduction="none")
+    return (w_f * ce_f + cfg.coarse_weight * w_c * ce_c).sum() / w_f.sum()
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """
+    PGM training settings.
+
+    :param epochs: Passes over the training set.
+    :param batch_size: Mini-batch size.
+    :param lr: AdamW peak learning rate (cosine decay to 5 % of it).
+    :param weight_decay: AdamW weight decay.
+    :param seed: Seed of initialisation and shuffling.
+    """
+
+    epochs: int = 40
+    batch_size: int = 256
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train_pgm` returns: the model (eval mode) and the per-epoch mean loss."""
+
+    model: PolicyGuidanceModel
+    losses: list[float] = field(default_factory=list)
+
+
+def train_pgm(
+    obs: np.ndarray,
+    actions: np.ndarray,
+    confidences: np.ndarray | None = None,
+    coarse_confidences: np.ndarray | None = None,
+    config: PGMConfig | None = None,
+    train: TrainConfig | None = None,
+    progress: bool = False,
+) -> TrainResult:
+    """
+    Train a PGM on labelled snapshots.
+
+    :param obs: ``(n, obs_size)`` observations.
+    :param actions: ``(n,)`` fine labels.
+    :param confidences: ``(n,)`` teacher confidences (default 1).
+    :param coarse_confidences: ``(n,)`` lateral-class confidences (default ``confidences``).
+    :param config: Model config.
+    :param train: Training settings.
+    :param progress: Show a tqdm bar over epochs.
+    """
+    train = train if train is not None else TrainConfig()
+    th.manual_seed(train.seed)
+    model = PolicyGuidanceModel(config)
+    x = th.as_tensor(obs, dtype=th.float32)
+    y = th.as_tensor(actions, dtype=th.int64)
+    c = th.ones(len(y)) if confidences is None else th.as_tensor(confidences, dtype=th.float32)
+    cc = c if coarse_confidences is None else th.as_tensor(coarse_confidences, dtype=th.float32)
+    opt = th.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=train.weight_decay)
+    steps_per_epoch = max(1, math.ceil(len(y) / train.batch_size))
+    sched = th.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=train.lr, total_steps=train.epochs * steps_per_epoch, pct_start=0.1, final_div_factor=20.0
+    )
+    gen = th.Generator().manual_seed(train.seed)
+    result = TrainResult(model)
+    epochs: Any = range(train.epochs)
+    if progress:
+        from tqdm.auto import tqdm
+
+        epochs = tqdm(epochs, desc="PGM", unit="epoch")
+    model.train()
+    for _ in epochs:
+        perm = th.randperm(len(y), generator=gen)
+        total = 0.0
+        for start in range(0, len(y), train.batch_size):
+            idx = perm[start : start + train.batch_size]
+            loss = pgm_loss(model, x[idx], y[idx], c[idx], cc[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            total += loss.item() * len(idx)
+        result.losses.append(total / len(y))
+        if progress:
+            epochs.set_postfix(loss=f"{result.losses[-1]:.4f}")
+    model.eval()
+    return result
+
+
+# ---------------------------------------------------------------------- validation
+
+
+def _reliability(confidence: np.ndarray, correct: np.ndarray, n_bins: int) -> dict[str, Any]:
+    edges = np.linspace(0.0, 1.0, n_bins + 1)
+    which = np.clip(np.digitize(confidence, edges[1:-1]), 0, n_bins - 1)
+    counts = np.bincount(which, minlength=n_bins)
+    acc = np.bincount(which, weights=correct, minlength=n_bins) / np.maximum(counts, 1)
+    conf = np.bincount(which, weights=confidence, minlength=n_bins) / np.maximum(counts, 1)
+    ece = float(np.sum(counts / max(len(confidence), 1) * np.abs(acc - conf)))
+    return {
+        "edges": edges.tolist(),
+        "counts": counts.tolist(),
+        "accuracy": acc.tolist(),
+        "confidence": conf.tolist(),
+        "ece": ece,
+    }
+
+
+def validate_pgm(
+    model: PolicyGuidanceModel,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    tau_fine: float | None = None,
+    tau_coarse: float | None = None,
+    n_bins: int = 10,
+) -> dict[str, Any]:
+    """
+    Validation report on held-out labels (the paper's PGM validation, plus calibration).
+
+    Coverages are shares of all samples; accuracies are within each branch (fine: argmax fine = label; coarse:
+    argmax coarse = the label's lateral class).
+
+    :param model: The PGM.
+    :param obs: ``(n, obs_size)`` held-out observations.
+    :param actions: ``(n,)`` their teacher labels.
+    :param tau_fine: Override of ``config.tau_fine``.
+    :param tau_coarse: Override of ``config.tau_coarse``.
+    :param n_bins: Bins of the reliability diagrams.
+    """
+    p_fine, p_coarse = model.probabilities(obs)
+    tf = model.config.tau_fine if tau_fine is None else tau_fine
+    tc = model.config.tau_coarse if tau_coarse is None else tau_coarse
+    _, branch = dual_confidence_gate(p_fine, p_coarse, tf, tc)
+    pf, pc, br = p_fine.numpy(), p_coarse.numpy(), branch.numpy()
+    y = np.asarray(actions)
+    fine_correct = pf.argmax(-1) == y
+    coarse_correct = pc.argmax(-1) == FINE_TO_COARSE[y]
+    n = max(len(y), 1)
+
+    def _acc(mask: np.ndarray, correct: np.ndarray) -> float:
+        return float(correct[mask].mean()) if mask.any() else float("nan")
+
+    fine, coarse = br == BRANCH_FINE, br == BRANCH_COARSE
+    return {
+        "n": len(y),
+        "tau_fine": tf,
+        "tau_coarse": tc,
+        "fine_coverage": float(fine.sum() / n),
+        "fine_accuracy": _acc(fine, fine_correct),
+        "coarse_coverage": float(coarse.sum() / n),
+        "coarse_accuracy": _acc(coarse, coarse_correct),
+        "rejection_rate": float((br == BRANCH_NONE).sum() / n),
+        "overall_fine_accuracy": float(fine_correct.mean()) if len(y) else float("nan"),
+        "overall_coarse_accuracy": float(coarse_correct.mean()) if len(y) else float("nan"),
+        "reliability_fine": _reliability(pf.max(-1), fine_correct.astype(float), n_bins),
+        "reliability_coarse": _reliability(pc.max(-1), coarse_correct.astype(float), n_bins),
+    }
+
+
+def plot_reliability(report: dict[str, Any], path: str | Path) -> Path:
+    """Draw the fine and coarse reliability diagrams of a :func:`validate_pgm` report to an image file."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 4))
+    for ax, key, title in zip(axes, ("reliability_fine", "reliability_coarse"), ("fine head", "coarse head"), strict=True):
+        rel = report[key]
+        edges = np.asarray(rel["edges"])
+        centers = (edges[:-1] + edges[1:]) / 2
+        counts = np.asarray(rel["counts"])
+        acc = np.where(counts > 0, rel["accuracy"], np.nan)
+        ax.bar(centers, acc, width=edges[1] - edges[0], edgecolor="k", alpha=0.7, label="accuracy")
+        ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect calibration")
+        ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="max probability", ylabel="accuracy", title=f"{title} (ECE {rel['ece']:.3f})")
+        ax.legend(loc="upper left")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def time_inference(
+    model: PolicyGuidanceModel | NumpyPGM, batch_sizes: tuple[int, ...] = (1, 12), repeats: int = 300
+) -> dict[int, float]:
+    """
+    Median wall time (ms) of one gated guidance call (observations in, prior and branch out) per batch size, on the
+    current thread setting (call ``torch.set_num_threads(1)`` first, and pin BLAS to one thread for numpy).
+
+    :param model: The PGM (put in eval mode) or its :class:`NumpyPGM`.
+    :param batch_sizes: Batch sizes to time.
+    :param repeats: Timed calls per batch size (after 20 warm-up calls).
+    """
+    if isinstance(model, PolicyGuidanceModel):
+        model.eval()
+    rng = np.random.default_rng(0)
+    out = {}
+    for b in batch_sizes:
+        obs = rng.normal(size=(b, model.config.obs_size)).astype(np.float32)
+        times = []
+        with th.inference_mode():
+            for i in range(repeats + 20):
+                t0 = time.perf_counter()
+                model.guidance(obs)
+                if i >= 20:
+                    times.append(time.perf_counter() - t0)
+        out[b] = float(np.median(times) * 1e3)
+    return out
+
+
+# ---------------------------------------------------------------------- numpy inference
+
+
+class NumpyPGM:
+    """
+    The same forward pass as :class:`PolicyGuidanceModel` in plain numpy (float32), for per-step guidance on one CPU
+    thread: for 11 tokens and a batch of 12, torch's per-operator overhead dominates, numpy's is a few times lower.
+    Built from a trained model; results match it to float32 rounding.
+
+    :param model: The trained PGM.
+    """
+
+    def __init__(self, model: PolicyGuidanceModel) -> None:
+        self.config = model.config
+        sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.state_dict().items()}
+        types = model.token_type.cpu().numpy()
+        self.token_index = model.token_index.cpu().numpy()  # (T, F)
+        self.weight = sd["type_weight"][types]  # (T, F, d)
+        self.bias = sd["type_bias"][types]  # (T, d)
+        self.scale = model.feature_scale.cpu().numpy()
+        self.slot_x = model.slot_x.cpu().numpy()
+        self.blocks = [
+            {name: sd[f"blocks.{i}.{name}"] for name in _BLOCK_PARAMS} | {"heads": model.config.n_heads}
+            for i in range(model.config.n_layers)
+        ]
+        self.norm_w, self.norm_b = sd["norm.weight"], sd["norm.bias"]
+        self.fine_w, self.fine_b = sd["fine_head.weight"].T.copy(), sd["fine_head.bias"]
+        self.coarse_w, self.coarse_b = sd["coarse_head.weight"].T.copy(), sd["coarse_head.bias"]
+        for block in self.blocks:  # pre-transpose the linear layers: x @ W.T -> x @ Wt
+            for name in ("qkv", "proj", "fc1", "fc2"):
+                block[f"{name}.weight"] = block[f"{name}.weight"].T.copy()
+
+    @staticmethod
+    def _ln(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+        mu = x.mean(-1, keepdims=True)
+        xc = x - mu
+        return xc / np.sqrt((xc * xc).mean(-1, keepdims=True) + 1e-5) * w + b
+
+    def _block(self, x: np.ndarray, bias: np.ndarray, p: dict[str, Any], self_only: bool) -> np.ndarray:
+        b, t, d = x.shape
+        h = p["heads"]
+        hd = d // h
+        qkv = (self._ln(x, p["ln1.weight"], p["ln1.bias"]) @ p["qkv.weight"] + p["qkv.bias"]).reshape(b, t, 3, h, hd)
+        q = (qkv[:, :1, 0] if self_only else qkv[:, :, 0]).transpose(0, 2, 1, 3)  # (B, H, Tq, hd)
+        k, v = qkv[:, :, 1].transpose(0, 2, 3, 1), qkv[:, :, 2].transpose(0, 2, 1, 3)  # (B, H, hd, T), (B, H, T, hd)
+        att = q @ k * np.float32(hd**-0.5) + bias  # (B, H, Tq, T)
+        att = np.exp(att - att.max(-1, keepdims=True))
+        att /= att.sum(-1, keepdims=True)
+        y = (att @ v).transpose(0, 2, 1, 3).reshape(b, q.shape[2], d)
+        x = (x[:, :1] if self_only else x) + y @ p["proj.weight"] + p["proj.bias"]
+        f = self._ln(x, p["ln2.weight"], p["ln2.bias"]) @ p["fc1.weight"] + p["fc1.bias"]
+        f = 0.5 * f * (1.0 + np.tanh(np.float32(math.sqrt(2.0 / math.pi)) * (f + np.float32(0.044715) * f * f * f)))
+        return x + f @ p["fc2.weight"] + p["fc2.bias"]
+
+    def probabilities(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``p_fine (B, 9)``, ``p_coarse (B, 3)`` for ``(B, obs_size)`` observations."""
+        obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.config.obs_size)
+        b = obs.shape[0]
+        dist = np.sqrt(obs[:, 0:1] ** 2 + obs[:, 1:2] ** 2)  # (B, 1)
+        extra = np.concatenate(
+            [np.log1p(dist) / np.float32(math.log1p(50.0)), obs[:, 0:2] / np.maximum(dist, 1e-6), np.zeros_like(dist)], axis=1
+        )
+        aug = np.concatenate([obs * self.scale, extra], axis=1)  # (B, obs_size + 4)
+        feats = aug[:, self.token_index]  # (B, T, F)
+        x = np.einsum("btf,tfd->btd", feats, self.weight) + self.bias  # (B, T, d)
+        pad = (np.abs(obs[:, self.slot_x]) < 1e-3) & (np.abs(obs[:, self.slot_x + 1]) < 1e-3)  # (B, O + R)
+        bias = np.zeros((b, 1, 1, x.shape[1]), dtype=np.float32)
+        bias[:, 0, 0, 1:][pad] = -np.inf
+        last = len(self.blocks) - 1
+        for i, p in enumerate(self.blocks):
+            x = self._block(x, bias, p, i == last)
+        h = self._ln(x[:, 0], self.norm_w, self.norm_b)  # (B, d)
+        fine, coarse = h @ self.fine_w + self.fine_b, h @ self.coarse_w + self.coarse_b
+        fine = np.exp(fine - fine.max(-1, keepdims=True))
+        coarse = np.exp(coarse - coarse.max(-1, keepdims=True))
+        return fine / fine.sum(-1, keepdims=True), coarse / coarse.sum(-1, keepdims=True)
+
+    def guidance(
+        self, obs: np.ndarray, tau_fine: float | None = None, tau_coarse: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Gated prior ``(B, 9)`` and branch ``(B,)``, as :meth:`PolicyGuidanceModel.guidance`, in numpy."""
+        pf, pc = self.probabilities(obs)
+        tf = self.config.tau_fine if tau_fine is None else tau_fine
+        tc = self.config.tau_coarse if tau_coarse is None else tau_coarse
+        fine_ok = pf.max(-1) >= tf
+        coarse_ok = ~fine_ok & (pc.max(-1) >= tc)
+        broadcast = (pc / np.array([len(g) for g in COARSE_GROUPS], dtype=np.float32))[:, FINE_TO_COARSE]
+        prior = np.where(fine_ok[:, None], pf, np.where(coarse_ok[:, None], broadcast, 0.0)).astype(np.float32)
+        branch = np.where(fine_ok, BRANCH_FINE, np.where(coarse_ok, BRANCH_COARSE, BRANCH_NONE))
+        return prior, branch
+
+
+_BLOCK_PARAMS = (
+    "ln1.weight",
+    "ln1.bias",
+    "qkv.weight",
+    "qkv.bias",
+    "proj.weight",
+    "proj.bias",
+    "ln2.weight",
+    "ln2.bias",
+    "fc1.weight",
+    "fc1.bias",
+    "fc2.weight",
+    "fc2.bias",
+)
