@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -282,6 +284,7 @@ class IQNPolicy(BasePolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         alpha: float | np.ndarray = 1.0,
         risk_distortion: RiskDistortion | None = None,
+        pgm_config: dict[str, Any] | None = None,
     ):
         if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
             # The fused Adam kernel makes a gradient step of Lin's network ~15 % faster on a CPU than the
@@ -328,6 +331,27 @@ class IQNPolicy(BasePolicy):
             "normalize_images": normalize_images,
         }
         self._build(lr_schedule)
+        # Guidance (GUIDER phase 1): a frozen Policy Guidance Model saved with the policy, and a hook that may
+        # reshape the acting values (set by sb3_guider.guidance.PGMGuidance during collection only).
+        self.pgm: nn.Module | None = None
+        self.pgm_config: dict[str, Any] | None = None
+        self.q_value_hook: Callable[[PyTorchObs, th.Tensor], th.Tensor] | None = None
+        if pgm_config is not None:
+            from sb3_guider.guidance.pgm import PGMConfig, PolicyGuidanceModel  # guidance imports this module
+
+            self.attach_pgm(PolicyGuidanceModel(PGMConfig(**pgm_config)))
+
+    def attach_pgm(self, pgm: nn.Module) -> None:
+        """
+        Keep a Policy Guidance Model as a frozen submodule: it is saved and loaded with the policy, never trained.
+
+        :param pgm: A :class:`sb3_guider.guidance.PolicyGuidanceModel`.
+        """
+        pgm = pgm.to(self.device).eval()
+        for parameter in pgm.parameters():
+            parameter.requires_grad_(False)
+        self.pgm = pgm
+        self.pgm_config = asdict(pgm.config)  # type: ignore[call-overload]
 
     def _build(self, lr_schedule: Schedule) -> None:
         """
@@ -415,7 +439,10 @@ class IQNPolicy(BasePolicy):
     def _predict(self, obs: PyTorchObs, deterministic: bool = True, alpha: float | np.ndarray | None = None) -> th.Tensor:
         if alpha is None:
             alpha = self._call_alpha
-        return self.q_values(obs, deterministic, alpha).argmax(dim=1).reshape(-1)
+        q_values = self.q_values(obs, deterministic, alpha)  # (batch_size, n_actions)
+        if self.q_value_hook is not None:
+            q_values = self.q_value_hook(obs, q_values)
+        return q_values.argmax(dim=1).reshape(-1)
 
     def predict(
         self,
@@ -522,6 +549,7 @@ class IQNPolicy(BasePolicy):
                 features_extractor_kwargs=self.features_extractor_kwargs,
                 alpha=self.alpha,
                 risk_distortion=self.risk_distortion,
+                pgm_config=self.pgm_config,
             )
         )
         return data
