@@ -2,8 +2,10 @@
 
 ``guider demo``: one scripted episode (a goal-seeking controller that ignores hazards) in a Maritime or Terrestrial
 world, saved as a PNG of the last frame and a GIF of the episode. ``guider evaluate``: run methods on an evaluation
-protocol (``zoo_configs/eval/*.yml``) and write tables and figures. The full GUIDER pipeline will be
-``guider reproduce``.
+protocol (``zoo_configs/eval/*.yml``) and write tables and figures. ``guider evolve``: the risk-function search.
+``guider distill``: snapshots -> teacher labels -> Policy Guidance Model -> validation (resumable stages).
+``guider train``: IQN/IEQN on the curriculum, with checkpoints, optional PGM guidance and resume. The full GUIDER
+pipeline will be ``guider reproduce``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from typing import Any
 from guider_envs import BatchedWorld, ScenarioConfig, ScenarioError, resolve_world
 from guider_envs.rendering import rollout_frames, save_episode
 from guider_envs.scripted import steer_to_goal
+from sb3_guider.commands.distill import add_distill_parser
+from sb3_guider.commands.train import add_train_parser
 from sb3_guider.evolution.cli import add_evolve_parser
 
 
@@ -133,6 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.set_defaults(func=_evaluate)
 
     add_evolve_parser(sub)
+    add_distill_parser(sub)
+    add_train_parser(sub)
     return parser
 
 

@@ -77,3 +77,14 @@ def test_pgm_is_saved_and_loaded_with_the_model(tmp_path):
     loaded.set_env(model.get_env())
     loaded.learn(30, callback=resumed, reset_num_timesteps=False)
     assert resumed.pgm is loaded.policy.pgm
+
+
+def test_every_iqn_family_policy_alias_round_trips_a_pgm(tmp_path):
+    from sb3_guider import IEQN
+
+    for algo, policy in ((IQN, "MultiRobotPolicy"), (IEQN, "MultiRobotPolicy"), (IEQN, "MlpPolicy")):
+        venv = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=1, seed=0)
+        model = algo(policy, venv, replay_buffer_class=MultiRobotReplayBuffer, learning_starts=0, seed=0)
+        model.learn(9, callback=PGMGuidance(constant_pgm(2)))
+        model.save(tmp_path / "m.zip")
+        assert isinstance(algo.load(tmp_path / "m.zip").policy.pgm, PolicyGuidanceModel), (algo.__name__, policy)

@@ -1,0 +1,402 @@
+"""``guider train``: IQN or IEQN on the paper's curriculum, one VecEnv slot per robot, with checkpoints and resume.
+
+Counting: ``--timesteps`` and ``--checkpoint-every`` are SB3 timesteps, i.e. **slot steps** (each VecEnv step adds
+``--n-slots`` of them, padding and finished-robot slots included). The curriculum (``--stage-steps``) counts
+**joint world steps** (each VecEnv step adds the number of worlds, ``n_slots // robots``). The command prints the
+conversion; with 21 slots the paper's 3 x 0.5 M joint world steps are 7,625,000 slot steps.
+
+Resume: every checkpoint (``DIR/checkpoints/rl_model_<N>_steps.zip``, SB3's ``CheckpointCallback`` with the replay
+buffer) gets a ``rl_model_clock_<N>_steps.json`` holding the curriculum clock ``venv.joint_steps``, written last, so
+a checkpoint counts as complete only with its JSON and its buffer (only the newest ``--keep-buffers`` buffers are
+kept: ~300 MB each at the reference buffer size). Rerunning the same command (a larger ``--timesteps`` to go on)
+loads the newest complete checkpoint and its buffer, restores the clock and continues with
+``learn(remaining, reset_num_timesteps=False)``. The worlds are rebuilt at the restored stage with a fresh scenario
+stream, and the episodes in flight at the checkpoint are lost (as with any SB3 checkpoint); a resumed run is
+therefore not bit-identical to an uninterrupted one. ``DIR/run.json`` records the run's configuration, and resuming
+with a different one is refused.
+
+Presets (``--config``, ``zoo_configs/train/*.yml``): a flat YAML mapping of the algorithm's constructor arguments,
+plus the run keys ``n_timesteps``, ``n_slots`` and ``stage_steps`` (command-line flags override them). Unknown keys
+are an error before anything is built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import math
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_guider.commands import file_digest
+
+#: Preset keys that configure the run rather than the algorithm.
+RUN_KEYS = ("n_timesteps", "n_slots", "stage_steps")
+#: Constructor arguments the command sets itself (a preset may not).
+RESERVED_KEYS = ("policy", "env", "replay_buffer_class", "tensorboard_log", "seed", "device", "_init_setup_model")
+RUN_DEFAULTS = {"n_slots": 21, "stage_steps": 500_000}
+CHECKPOINT = re.compile(r"rl_model_(\d+)_steps\.zip$")
+
+
+def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """
+    Register the ``train`` sub-command.
+
+    :param subparsers: What ``ArgumentParser.add_subparsers()`` returned.
+    """
+    parser = subparsers.add_parser(
+        "train",
+        help="train IQN/IEQN on the curriculum (checkpoints, optional PGM guidance, resume)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--algo", choices=["iqn", "ieqn"], default="iqn")
+    parser.add_argument("--env", choices=["maritime", "terrestrial"], default="maritime")
+    parser.add_argument(
+        "--timesteps",
+        type=int,
+        default=None,
+        help="total SB3 timesteps = SLOT steps (n_slots per VecEnv step), not joint world steps; default: the preset's "
+        "n_timesteps. Rerun with a larger value to continue a run",
+    )
+    parser.add_argument("--out", required=True, help="run folder (checkpoints/, final_model.zip, run.json)")
+    parser.add_argument("--config", default=None, help="YAML preset, e.g. zoo_configs/train/iqn_maritime.yml")
+    parser.add_argument("--n-slots", type=int, default=None, help="VecEnv slots (default 21, a multiple of 3, 5 and 7)")
+    parser.add_argument("--stage-steps", type=int, default=None, help="joint world steps per curriculum stage (default 0.5 M)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--guidance", default=None, help="a PGM file (guider distill's pgm.pt): PGM-IQN exploration")
+    parser.add_argument("--percentile", type=float, default=90.0, help="uncertainty trigger percentile of the guidance")
+    parser.add_argument("--tensorboard", default=None, help="tensorboard log folder")
+    parser.add_argument("--checkpoint-every", type=int, default=100_000, help="slot steps between checkpoints")
+    parser.add_argument(
+        "--keep-buffers", type=int, default=1, help="replay buffers kept with the newest checkpoints (0: all; ~300 MB each)"
+    )
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--verbose", type=int, default=0)
+    parser.set_defaults(func=train_main)
+    return parser
+
+
+# ---------------------------------------------------------------------- presets
+
+
+def algorithm_class(algo: str) -> type[Any]:
+    """``IQN`` or ``IEQN``."""
+    if algo == "iqn":
+        from sb3_guider.iqn import IQN
+
+        return IQN
+    if algo == "ieqn":
+        from sb3_guider.ieqn import IEQN
+
+        return IEQN
+    raise ValueError(f"unknown algorithm {algo!r}; choose iqn or ieqn")
+
+
+def _check_value(key: str, value: Any, default: Any) -> Any:
+    """Type-check a preset value against the constructor default (numbers must be numbers, not strings)."""
+    number = isinstance(default, (int, float)) and not isinstance(default, bool)
+    if isinstance(default, bool) and not isinstance(value, bool):
+        raise ValueError(f"preset key {key!r} must be true or false, got {value!r}")
+    if number and (isinstance(value, bool) or not isinstance(value, (int, float))):
+        raise ValueError(f"preset key {key!r} must be a number, got {value!r} (YAML needs '1.0e-4', not '1e-4')")
+    if key == "train_freq" and isinstance(value, list):
+        return tuple(value)  # YAML has no tuples: [4, "transition"]
+    return value
+
+
+def load_preset(path: str | os.PathLike[str] | None, algo: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """
+    Read and check a YAML preset.
+
+    :param path: The file (``None``: no preset).
+    :param algo: ``"iqn"`` or ``"ieqn"`` (the valid keys are its constructor's arguments).
+    :return: ``(run settings, hyperparameters)``.
+    """
+    if path is None:
+        return {}, {}
+    import yaml
+
+    file = Path(path)
+    if not file.is_file():
+        raise ValueError(f"--config: no preset file {str(file)!r}")
+    try:
+        data = yaml.safe_load(file.read_text()) or {}
+    except yaml.YAMLError as error:
+        raise ValueError(f"--config {file}: not valid YAML: {error}") from error
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {file}: expected a mapping of hyperparameters, got {type(data).__name__}")
+    parameters = inspect.signature(algorithm_class(algo).__init__).parameters
+    allowed = (set(parameters) - {"self", *RESERVED_KEYS}) | set(RUN_KEYS)
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise ValueError(f"--config {file}: unknown key(s) {unknown} for {algo}; allowed: {sorted(allowed)}")
+    run = {k: data[k] for k in RUN_KEYS if k in data}
+    for key, value in run.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"--config {file}: {key} must be a positive integer, got {value!r}")
+    hyper = {k: _check_value(k, v, parameters[k].default) for k, v in data.items() if k not in RUN_KEYS}
+    return run, hyper
+
+
+# ---------------------------------------------------------------------- step counting
+
+
+def joint_steps_after(timesteps: int, n_slots: int, curriculum: Any) -> int:
+    """
+    Joint world steps after ``timesteps`` slot steps (``ceil(timesteps / n_slots)`` VecEnv steps) from the start.
+
+    :param timesteps: SB3 timesteps (slot steps).
+    :param n_slots: VecEnv slots.
+    :param curriculum: The :class:`~guider_envs.Curriculum`.
+    """
+    calls = math.ceil(timesteps / n_slots)
+    joint = 0
+    while calls > 0:
+        stage = curriculum.stage_index(joint)
+        worlds = n_slots // curriculum.stages[stage].scenario.n_robots
+        nxt = curriculum.stages[stage + 1].start_step if stage + 1 < len(curriculum) else math.inf
+        take = calls if nxt == math.inf else min(calls, math.ceil((nxt - joint) / worlds))
+        joint += take * worlds
+        calls -= take
+    return joint
+
+
+def timesteps_for(joint_steps: int, n_slots: int, curriculum: Any) -> int:
+    """
+    Slot steps needed to reach ``joint_steps`` joint world steps (the inverse of :func:`joint_steps_after`).
+
+    :param joint_steps: Target joint world steps.
+    :param n_slots: VecEnv slots.
+    :param curriculum: The :class:`~guider_envs.Curriculum`.
+    """
+    joint, calls = 0, 0
+    while joint < joint_steps:
+        stage = curriculum.stage_index(joint)
+        worlds = n_slots // curriculum.stages[stage].scenario.n_robots
+        nxt = curriculum.stages[stage + 1].start_step if stage + 1 < len(curriculum) else math.inf
+        take = math.ceil((min(nxt, joint_steps) - joint) / worlds)
+        joint += take * worlds
+        calls += take
+    return calls * n_slots
+
+
+# ---------------------------------------------------------------------- checkpoints
+
+
+class CurriculumClockCallback(BaseCallback):
+    """
+    Write the curriculum clock next to each checkpoint of a ``CheckpointCallback`` with the same ``save_freq``.
+
+    Put it *after* the ``CheckpointCallback`` in the list: the JSON is then written after the model and the buffer,
+    and its presence marks the checkpoint complete.
+
+    :param venv: The training :class:`~sb3_guider.MultiRobotVecEnv`.
+    :param save_freq: Calls between checkpoints (the ``CheckpointCallback``'s).
+    :param save_path: The checkpoint folder.
+    :param keep_buffers: Replay buffers kept (the newest ones; ``0`` keeps all). A full buffer is ~300 MB and there
+        is one per checkpoint, so older ones are deleted; their model zips stay (for evaluation, not for resuming).
+    """
+
+    def __init__(self, venv: Any, save_freq: int, save_path: str | Path, keep_buffers: int = 1) -> None:
+        super().__init__()
+        self.venv, self.save_freq, self.save_path, self.keep_buffers = venv, save_freq, Path(save_path), keep_buffers
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq == 0:
+            write_clock(self.save_path / f"rl_model_clock_{self.num_timesteps}_steps.json", self.num_timesteps, self.venv)
+            if self.keep_buffers > 0:
+                buffers = sorted(self.save_path.glob("rl_model_replay_buffer_*_steps.pkl"), key=_steps_of, reverse=True)
+                for old in buffers[self.keep_buffers :]:
+                    old.unlink(missing_ok=True)
+        return True
+
+
+def _steps_of(path: Path) -> int:
+    match = re.search(r"_(\d+)_steps\.", path.name)
+    return int(match.group(1)) if match else -1
+
+
+def write_clock(path: Path, num_timesteps: int, venv: Any) -> None:
+    """Atomically write ``{"num_timesteps", "joint_steps"}`` to ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"num_timesteps": int(num_timesteps), "joint_steps": int(venv.joint_steps)}))
+    os.replace(tmp, path)
+
+
+def newest_checkpoint(folder: Path) -> tuple[Path, Path, dict[str, int]] | None:
+    """
+    The newest complete checkpoint in ``folder``: model, replay buffer and clock JSON all present.
+
+    :return: ``(model zip, buffer pkl, clock)`` or ``None``.
+    """
+    if not folder.is_dir():
+        return None
+    found = sorted(((int(m.group(1)), p) for p in folder.iterdir() if (m := CHECKPOINT.search(p.name))), reverse=True)
+    for steps, model in found:
+        buffer = folder / f"rl_model_replay_buffer_{steps}_steps.pkl"
+        clock = folder / f"rl_model_clock_{steps}_steps.json"
+        if buffer.is_file() and clock.is_file():
+            return model, buffer, json.loads(clock.read_text())
+    return None
+
+
+# ---------------------------------------------------------------------- the command
+
+
+def _resolve(args: argparse.Namespace) -> dict[str, Any]:
+    """Preset + flags -> the run configuration, every check before anything is built."""
+    run, hyper = load_preset(args.config, args.algo)
+    settings = {**RUN_DEFAULTS, **run}
+    for key, flag in (("n_timesteps", args.timesteps), ("n_slots", args.n_slots), ("stage_steps", args.stage_steps)):
+        if flag is not None:
+            settings[key] = flag
+    if "n_timesteps" not in settings:
+        raise ValueError("give --timesteps (or n_timesteps in the --config preset)")
+    for key in ("n_timesteps", "n_slots", "stage_steps"):
+        if settings[key] < 1:
+            raise ValueError(f"{key} must be >= 1, got {settings[key]}")
+    if args.keep_buffers < 0:
+        raise ValueError(f"--keep-buffers must be >= 0, got {args.keep_buffers}")
+    if args.checkpoint_every < 1:
+        raise ValueError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
+    if not 0.0 < args.percentile < 100.0:
+        raise ValueError(f"--percentile must be in (0, 100), got {args.percentile}")
+    guidance = None
+    if args.guidance is not None:
+        from sb3_guider.guidance import PolicyGuidanceModel
+
+        if not Path(args.guidance).is_file():
+            raise ValueError(f"--guidance: no PGM file {args.guidance!r} (guider distill writes DIR/pgm.pt)")
+        PolicyGuidanceModel.load(args.guidance)  # a wrong file fails here, not after the env is built
+        guidance = {"path": str(Path(args.guidance).resolve()), "digest": file_digest(args.guidance)}
+    return {
+        "algo": args.algo,
+        "env": args.env,
+        "seed": args.seed,
+        "n_slots": settings["n_slots"],
+        "stage_steps": settings["stage_steps"],
+        "n_timesteps": settings["n_timesteps"],
+        "hyperparameters": {k: list(v) if isinstance(v, tuple) else v for k, v in hyper.items()},
+        "guidance": guidance,
+        "percentile": args.percentile if guidance else None,
+    }
+
+
+def _check_run_file(out: Path, config: dict[str, Any]) -> None:
+    """Refuse to resume a checkpointed run with a different configuration (only ``n_timesteps`` may change)."""
+    path = out / "run.json"
+    # only a run with a checkpoint to resume is protected: before that, a changed command simply starts afresh
+    if path.exists() and newest_checkpoint(out / "checkpoints") is not None:
+        previous = json.loads(path.read_text())
+        changed = sorted(k for k in config if k != "n_timesteps" and previous.get(k) != config[k])
+        if changed:
+            raise ValueError(
+                f"{out} holds a run with a different {', '.join(changed)} (see {path}); use another --out or the same settings"
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(config, indent=2))
+
+
+def run_train(args: argparse.Namespace) -> dict[str, Any]:
+    """
+    Build (or resume) and train the model; save ``DIR/final_model.zip``.
+
+    :param args: Parsed ``guider train`` arguments.
+    :return: A summary (``num_timesteps``, ``joint_steps``, ``resumed_from``...).
+    """
+    config = _resolve(args)
+    out = Path(args.out)
+    _check_run_file(out, config)
+
+    from guider_envs import paper_curriculum
+    from sb3_guider import MultiRobotReplayBuffer, MultiRobotVecEnv
+
+    curriculum = paper_curriculum(currents=args.env == "maritime", stage_steps=config["stage_steps"])
+    n_slots, total = config["n_slots"], config["n_timesteps"]
+    venv = MultiRobotVecEnv(args.env, curriculum=curriculum, n_slots=n_slots, seed=args.seed)
+    cls = algorithm_class(args.algo)
+    checkpoints = out / "checkpoints"
+    latest = newest_checkpoint(checkpoints)
+    resumed_from = None
+    if latest is not None:
+        model_path, buffer_path, clock = latest
+        venv.joint_steps = clock["joint_steps"]  # before the reset in learn(): the worlds are built at this stage
+        model = cls.load(model_path, env=venv, device=args.device, tensorboard_log=args.tensorboard)
+        model.load_replay_buffer(buffer_path)
+        resumed_from = str(model_path)
+        print(f"[train] resuming from {model_path} ({model.num_timesteps} timesteps, {venv.joint_steps} joint world steps)")
+    else:
+        model = cls(
+            "MultiRobotPolicy",
+            venv,
+            replay_buffer_class=MultiRobotReplayBuffer,
+            tensorboard_log=args.tensorboard,
+            seed=args.seed,
+            device=args.device,
+            verbose=args.verbose,
+            **{k: tuple(v) if k == "train_freq" and isinstance(v, list) else v for k, v in config["hyperparameters"].items()},
+        )
+    full = timesteps_for(len(curriculum) * config["stage_steps"], n_slots, curriculum)
+    print(
+        f"[train] {args.algo} on {args.env}: {total:,} timesteps (slot steps, {n_slots} per VecEnv step) = about "
+        f"{joint_steps_after(total, n_slots, curriculum):,} joint world steps; the whole curriculum "
+        f"({len(curriculum)} x {config['stage_steps']:,} joint world steps) needs {full:,} timesteps"
+    )
+    remaining = total - model.num_timesteps
+    if remaining > 0:
+        model.learn(
+            remaining,
+            callback=_callbacks(args, config, venv, checkpoints),
+            reset_num_timesteps=resumed_from is None,
+            tb_log_name=args.algo.upper(),
+        )
+    else:
+        print(f"[train] already at {model.num_timesteps:,} >= {total:,} timesteps; nothing to learn")
+    final = out / "final_model.zip"
+    model.save(final)
+    write_clock(out / "final_model_clock.json", model.num_timesteps, venv)
+    return {
+        "out": str(out),
+        "final_model": str(final),
+        "num_timesteps": int(model.num_timesteps),
+        "joint_steps": int(venv.joint_steps),
+        "stage": int(curriculum.stage_index(venv.joint_steps)),
+        "resumed_from": resumed_from,
+        "replay_buffer_size": int(model.replay_buffer.size()) if model.replay_buffer is not None else 0,
+    }
+
+
+def _callbacks(args: argparse.Namespace, config: dict[str, Any], venv: Any, checkpoints: Path) -> list[BaseCallback]:
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    # CheckpointCallback counts calls (VecEnv steps): convert the slot-step period
+    save_freq = max(args.checkpoint_every // config["n_slots"], 1)
+    callbacks: list[BaseCallback] = [
+        CheckpointCallback(save_freq, str(checkpoints), save_replay_buffer=True, verbose=args.verbose),
+        CurriculumClockCallback(
+            venv, save_freq, checkpoints, args.keep_buffers
+        ),  # after the checkpoint: its JSON marks it complete
+    ]
+    if config["guidance"] is not None:
+        from sb3_guider.guidance import PGMGuidance
+
+        callbacks.append(PGMGuidance(config["guidance"]["path"], percentile=args.percentile, verbose=args.verbose))
+    return callbacks
+
+
+def train_main(args: argparse.Namespace) -> int:
+    """
+    ``guider train``: train or resume, then print a JSON summary.
+
+    :param args: Parsed arguments.
+    :return: Exit status.
+    """
+    print(json.dumps(run_train(args), indent=2))
+    return 0

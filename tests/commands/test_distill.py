@@ -1,0 +1,91 @@
+import json
+
+import pytest
+import torch as th
+
+from sb3_guider.cli import main
+from sb3_guider.commands.distill import PAPER_VALIDATION, format_summary
+from sb3_guider.guidance import PolicyGuidanceModel
+
+FILES = ("snapshots.npz", "labels.sqlite", "pgm.pt", "validation.json", "reliability.png", "stages.json")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def _distill(out, capsys, *extra):
+    code = main(
+        ["distill", "--env", "terrestrial", "--out", str(out), "--snapshots", "300", "--epochs", "2", "--no-progress", *extra]
+    )
+    text = capsys.readouterr().out
+    return code, json.loads(text.strip().splitlines()[-1]), text
+
+
+def test_distill_end_to_end_skips_finished_stages_and_reruns_changed_ones(tmp_path, capsys):
+    code, result, text = _distill(tmp_path, capsys)
+    assert code == 0 and result["ran"] == ["collect", "label", "train", "validate"]
+    assert all((tmp_path / f).is_file() for f in FILES)
+    assert "paper" in text and "rejection" in text and f"{PAPER_VALIDATION['fine_accuracy']:.2f} %" in text
+    report = json.loads((tmp_path / "validation.json").read_text())
+    assert report["n"] == 60  # 20 % of 300 labelled snapshots held out
+    assert abs(report["fine_coverage"] + report["coarse_coverage"] + report["rejection_rate"] - 1) < 1e-9
+    assert set(report["inference_ms"]["torch"]) == {"1", "12"}
+    stages = json.loads((tmp_path / "stages.json").read_text())
+    assert list(stages) == ["collect", "label", "train", "validate"]
+    assert stages["train"]["n_train"] == 240 and len(stages["train"]["losses"]) == 2
+    mtimes = {f: (tmp_path / f).stat().st_mtime_ns for f in ("snapshots.npz", "pgm.pt", "validation.json")}
+
+    code, result, text = _distill(tmp_path, capsys)  # same config: everything skipped
+    assert code == 0 and result["ran"] == [] and text.count(", skipped") == 4
+    assert {f: (tmp_path / f).stat().st_mtime_ns for f in mtimes} == mtimes
+    assert json.loads((tmp_path / "stages.json").read_text()) == stages
+
+    code, result, _ = _distill(tmp_path, capsys, "--epochs", "3")  # training changed: train + validate only
+    assert code == 0 and result["ran"] == ["train", "validate"]
+    assert (tmp_path / "snapshots.npz").stat().st_mtime_ns == mtimes["snapshots.npz"]
+    again = json.loads((tmp_path / "stages.json").read_text())
+    assert again["label"] == stages["label"] and len(again["train"]["losses"]) == 3
+
+    code, result, _ = _distill(tmp_path, capsys, "--epochs", "3", "--tau-fine", "0.3", "--tau-coarse", "0.4")
+    assert code == 0 and result["ran"] == ["validate"]  # thresholds only gate the model
+    config = PolicyGuidanceModel.load(tmp_path / "pgm.pt").config
+    assert (config.tau_fine, config.tau_coarse) == (0.3, 0.4)  # stored for guider train --guidance
+    assert json.loads((tmp_path / "validation.json").read_text())["tau_fine"] == 0.3
+
+
+def test_summary_handles_empty_branches():
+    report = {
+        "n": 5,
+        "teacher": "t",
+        "tau_fine": 0.8,
+        "tau_coarse": 0.8,
+        "fine_coverage": 0.0,
+        "fine_accuracy": float("nan"),
+        "coarse_coverage": 0.0,
+        "coarse_accuracy": float("nan"),
+        "rejection_rate": 1.0,
+        "inference_ms": {"torch": {"1": 0.5, "12": 0.9}},
+    }
+    text = format_summary(report)
+    assert "n/a" in text and "100.00 %" in text and "25.15 %" in text
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--behaviour", "missing.zip"], "--behaviour"),
+        (["--snapshots", "5"], "--snapshots"),
+        (["--epochs", "0"], "--epochs"),
+        (["--tau-fine", "1.5"], "--tau-fine"),
+    ],
+)
+def test_distill_bad_arguments_exit_2(tmp_path, capsys, extra, message):
+    assert main(["distill", "--out", str(tmp_path / "d"), *extra]) == 2
+    err = capsys.readouterr().err
+    assert "guider distill: error:" in err and message in err
+    assert not (tmp_path / "d" / "stages.json").exists()

@@ -1,0 +1,135 @@
+import json
+import zipfile
+from pathlib import Path
+
+import pytest
+import torch as th
+
+from guider_envs import paper_curriculum
+from sb3_guider.cli import main
+from sb3_guider.commands.train import joint_steps_after, load_preset, newest_checkpoint, timesteps_for
+from sb3_guider.guidance import PGMConfig, PolicyGuidanceModel
+
+PRESETS = Path(__file__).resolve().parents[2] / "zoo_configs" / "train"
+TINY = "buffer_size: 5000\nlearning_starts: 100\ntarget_update_interval: 200\ntrain_freq: 20\n"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+@pytest.fixture
+def preset(tmp_path):
+    path = tmp_path / "tiny.yml"
+    path.write_text(TINY)
+    return path
+
+
+def _train(out, preset, capsys, *extra):
+    args = ["train", "--env", "terrestrial", "--out", str(out), "--config", str(preset), "--stage-steps", "60"]
+    code = main([*args, "--checkpoint-every", "105", *extra])
+    captured = capsys.readouterr()
+    return code, (json.loads(captured.out[captured.out.index("{") :]) if code == 0 else captured.err)
+
+
+def _clock(out, steps):
+    return json.loads((out / "checkpoints" / f"rl_model_clock_{steps}_steps.json").read_text())
+
+
+def test_train_writes_checkpoints_and_resumes_from_the_newest(tmp_path, preset, capsys):
+    out = tmp_path / "run"
+    code, first = _train(out, preset, capsys, "--timesteps", "420")
+    assert code == 0 and first["num_timesteps"] == 420 and first["resumed_from"] is None
+    assert (out / "final_model.zip").is_file() and (out / "run.json").is_file()
+    model, buffer, clock = newest_checkpoint(out / "checkpoints")
+    assert model.name == "rl_model_420_steps.zip" and buffer.is_file()
+    assert clock == {"num_timesteps": 420, "joint_steps": first["joint_steps"]} and first["stage"] == 1
+
+    code, second = _train(out, preset, capsys, "--timesteps", "840")
+    assert code == 0 and second["resumed_from"].endswith("rl_model_420_steps.zip")
+    assert second["num_timesteps"] == 840 and second["stage"] == 2
+    # num_timesteps continued: the first checkpoint of the second run is at 525, not at 105
+    assert _clock(out, 525)["num_timesteps"] == 525
+    # the curriculum clock was restored (a fresh run would be at 5 * 7 = 35 joint world steps after 105 slot steps)
+    assert _clock(out, 420)["joint_steps"] < _clock(out, 525)["joint_steps"] <= _clock(out, 420)["joint_steps"] + 5 * 7
+    # the loaded buffer came along: more transitions than the 420 slot steps of the second run alone can give
+    assert second["replay_buffer_size"] > 420
+    # one replay buffer is kept (the newest); every checkpoint keeps its model and clock
+    assert [p.name for p in (out / "checkpoints").glob("*.pkl")] == ["rl_model_replay_buffer_840_steps.pkl"]
+    assert len(list((out / "checkpoints").glob("rl_model_clock_*.json"))) == 8
+
+    code, err = _train(out, preset, capsys, "--timesteps", "900", "--seed", "1")  # a different run in the same folder
+    assert code == 2 and "different seed" in err
+
+
+def _tiny_pgm(path):
+    return PolicyGuidanceModel(PGMConfig(d_model=16, n_heads=2, n_layers=1, d_ff=32)).save(path)
+
+
+@pytest.mark.parametrize("algo", ["iqn", "ieqn"])
+def test_train_with_guidance_stores_the_pgm_and_resumes(tmp_path, preset, capsys, algo):
+    from sb3_guider.commands.train import algorithm_class
+
+    pgm = _tiny_pgm(tmp_path / "pgm.pt")
+    out = tmp_path / "guided"
+    extra = ("--algo", algo, "--guidance", str(pgm), "--percentile", "80")
+    code, summary = _train(out, preset, capsys, "--timesteps", "210", *extra)
+    assert code == 0 and summary["num_timesteps"] == 210
+    with zipfile.ZipFile(out / "final_model.zip") as archive, archive.open("policy.pth") as handle:
+        state = th.load(handle, weights_only=True)
+    assert any(key.startswith("pgm.") for key in state)
+    assert json.loads((out / "run.json").read_text())["percentile"] == 80.0
+    code, summary = _train(out, preset, capsys, "--timesteps", "315", *extra)  # a guided run resumes guided
+    assert code == 0 and summary["resumed_from"].endswith("rl_model_210_steps.zip") and summary["num_timesteps"] == 315
+    assert algorithm_class(algo).load(out / "final_model.zip", device="cpu").policy.pgm is not None
+
+
+@pytest.mark.parametrize(
+    ("text", "extra", "message"),
+    [
+        ("learning_rat: 1.0e-4\n", [], "unknown key(s) ['learning_rat']"),
+        ("learning_rate: 1e-4\n", [], "must be a number"),
+        ("n_slots: 0\n", [], "n_slots must be a positive integer"),
+        ("- 1\n", [], "expected a mapping"),
+        ("target_mode: greedy\n", ["--algo", "ieqn"], "unknown key(s) ['target_mode'] for ieqn"),
+        (TINY, ["--guidance", "missing.pt"], "--guidance: no PGM file"),
+        (TINY, ["--percentile", "100"], "--percentile"),
+    ],
+)
+def test_bad_presets_and_paths_exit_2_before_training(tmp_path, capsys, text, extra, message):
+    path = tmp_path / "bad.yml"
+    path.write_text(text)
+    out = tmp_path / "run"
+    assert main(["train", "--timesteps", "100", "--out", str(out), "--config", str(path), *extra]) == 2
+    err = capsys.readouterr().err
+    assert "guider train: error:" in err and message in err
+    assert not out.exists()
+
+
+def test_missing_preset_and_timesteps_exit_2(tmp_path, capsys):
+    assert main(["train", "--timesteps", "100", "--out", str(tmp_path), "--config", str(tmp_path / "no.yml")]) == 2
+    assert "no preset file" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path)]) == 2
+    assert "--timesteps" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("algo", ["iqn", "ieqn"])
+@pytest.mark.parametrize("name", ["iqn_maritime", "iqn_terrestrial", "quick"])
+def test_shipped_presets_are_valid(algo, name):
+    run, hyper = load_preset(PRESETS / f"{name}.yml", algo)
+    assert run["n_slots"] == 21 and hyper["batch_size"] == 32 and hyper["learning_rate"] == 1e-4
+    if name != "quick":
+        assert hyper["buffer_size"] == 1_000_000 and hyper["target_update_interval"] == 10_000
+        assert hyper["learning_starts"] == 2000 and hyper["exploration_initial_eps"] == 0.6
+
+
+def test_step_conversion_matches_the_paper_curriculum():
+    curriculum = paper_curriculum(stage_steps=500_000)
+    # 21 slots: 7 / 4 / 3 worlds per VecEnv step in stages of 3 / 5 / 7 robots
+    assert abs(timesteps_for(1_500_000, 21, curriculum) - 7_625_000) <= 21
+    assert abs(joint_steps_after(7_625_000, 21, curriculum) - 1_500_000) <= 7
+    assert joint_steps_after(21 * 10, 21, curriculum) == 70
