@@ -18,6 +18,7 @@ import hashlib
 import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -25,6 +26,7 @@ import numpy as np
 from sb3_guider.baselines import IAPFController, RVOController
 from sb3_guider.common.risk import ConstantRisk, RiskAdapter
 from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk
+from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
 
 
@@ -209,8 +211,32 @@ def make_art_iqn(
     )
 
 
+def make_ieqn(checkpoint: str, alpha: float = 1.0, device: str = "cpu") -> RiskAdaptedModel:
+    """Factory of IEQN (risk-neutral by default: the mean-greedy expectile action)."""
+    return RiskAdaptedModel(IEQN.load(checkpoint, device=device), ConstantRisk(alpha))
+
+
+def make_guider(checkpoint: str, program: str, device: str = "cpu") -> RiskAdaptedModel:
+    """
+    Factory of GUIDER: a PGM-guided IQN checkpoint acting with an evolved risk function.
+
+    :param checkpoint: The Phase-1 (PGM-IQN) checkpoint.
+    :param program: A ``risk_alpha(s)`` program file; it must pass the evolution sandbox's validation.
+    :param device: Torch device.
+    """
+    from sb3_guider.evolution import load_validated  # evolution imports the evaluation package
+
+    return RiskAdaptedModel(_load_iqn(checkpoint, device), load_validated(Path(program)))
+
+
 register_method("iapf", make_iapf)
 register_method("rvo", make_rvo)
 register_method("iqn", make_iqn)
 register_method("ada-iqn", make_ada_iqn)
 register_method("art-iqn", make_art_iqn)
+register_method("ieqn", make_ieqn)
+register_method("guider", make_guider)
+# The ablations of the paper's Fig. 8 are the same adapters on a PGM-IQN checkpoint.
+register_method("guider-wo-ra", make_iqn)
+register_method("guider-ada", make_ada_iqn)
+register_method("guider-art", make_art_iqn)

@@ -1,6 +1,7 @@
 """IQN-family methods assembled by name from a checkpoint and a risk adapter, through the harness."""
 
 import numpy as np
+import pytest
 
 from guider_envs import ScenarioConfig
 from sb3_guider import IQN, MultiRobotReplayBuffer, MultiRobotVecEnv
@@ -45,3 +46,24 @@ def test_art_iqn_method_resets_its_forecaster_per_episode(tmp_path):
     assert method.risk_adapter._steps.tolist() == [3, 3, 3]
     method.reset(np.ones(3, dtype=bool))
     assert method.risk_adapter._steps.tolist() == [0, 0, 0]
+
+
+def test_every_method_of_table_3_and_the_ablations_is_registered():
+    from sb3_guider.evaluation.methods import registered_methods
+
+    expected = {"iapf", "rvo", "iqn", "ada-iqn", "art-iqn", "ieqn", "guider", "guider-wo-ra", "guider-ada", "guider-art"}
+    assert expected <= set(registered_methods())
+
+
+def test_guider_method_deploys_a_validated_program(tmp_path):
+    checkpoint = trained_checkpoint(tmp_path)
+    program = tmp_path / "risk_alpha.py"
+    program.write_text("def risk_alpha(s):\n    return 0.2 if s.min_clearance < 3.0 else 1.0\n")
+    method = method_factory("guider")(checkpoint=checkpoint, program=str(program))
+    obs = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=1, seed=1).reset()
+    actions, _ = method.predict(obs)
+    assert actions.shape == (3,)
+    hostile = tmp_path / "hostile.py"
+    hostile.write_text("def risk_alpha(s):\n    return open('/etc/passwd') and 1.0\n")
+    with pytest.raises(ValueError, match="open"):
+        method_factory("guider")(checkpoint=checkpoint, program=str(hostile))
