@@ -1,6 +1,6 @@
 """The ``guider`` command line.
 
-``guider demo``: one scripted episode (a goal-seeking controller that ignores hazards) in a Maritime or Terrestrial
+``guider demo``: one episode driven by a classical baseline (IAPF by default) in a Maritime or Terrestrial
 world, saved as a PNG of the last frame and a GIF of the episode. ``guider evaluate``: run methods on an evaluation
 protocol (``zoo_configs/eval/*.yml``) and write tables and figures. ``guider evolve``: the risk-function search.
 ``guider distill``: snapshots -> teacher labels -> Policy Guidance Model -> validation (resumable stages).
@@ -16,9 +16,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from guider_envs import BatchedWorld, ScenarioConfig, ScenarioError, resolve_world
 from guider_envs.rendering import rollout_frames, save_episode
 from guider_envs.scripted import steer_to_goal
+from sb3_guider.baselines import IAPFController, RVOController
 from sb3_guider.commands.distill import add_distill_parser
 from sb3_guider.commands.train import add_train_parser
 from sb3_guider.evolution.cli import add_evolve_parser
@@ -32,10 +35,19 @@ def _demo(args: argparse.Namespace) -> int:
     )
     world = BatchedWorld(1, scenario, physics, rewards, max_steps=args.max_steps, seed=args.seed, record_trajectories=True)
     world.reset()
-    frames = rollout_frames(world, steer_to_goal, max_steps=args.max_steps, every=args.every)
+    if args.controller == "steer":
+        policy = steer_to_goal
+    else:
+        controller = IAPFController() if args.controller == "iapf" else RVOController()
+
+        def policy(obs: np.ndarray) -> np.ndarray:
+            return controller.predict(obs.reshape(-1, obs.shape[-1]))[0].reshape(obs.shape[:-1])
+
+    frames = rollout_frames(world, policy, max_steps=args.max_steps, every=args.every)
     png, gif = save_episode(frames, Path(args.out) / f"{args.world}_episode")
     summary = {
         "world": args.world,
+        "controller": args.controller,
         "seed": args.seed,
         "steps": int(world.steps[0]),
         "reached": int(world.reached[0].sum()),
@@ -115,6 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--max-steps", type=int, default=360)
     demo.add_argument("--every", type=int, default=4, help="render every n-th step")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument(
+        "--controller",
+        choices=["iapf", "rvo", "steer"],
+        default="iapf",
+        help="IAPF or RVO baseline, or a goal-seeking controller that ignores hazards",
+    )
     demo.add_argument("--out", default="results/demo")
     demo.set_defaults(func=_demo)
 
