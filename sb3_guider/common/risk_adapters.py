@@ -211,7 +211,8 @@ class ARTRisk:
     def current_alpha(self) -> np.ndarray:
         """The forecaster's CVaR level of every slot, ``(n_slots,)``."""
         low, high = self.arms
-        q = 1.0 / (1.0 + np.exp(self._weights[:, 0] - self._weights[:, 1]))  # softmax weight of the neutral arm
+        # softmax weight of the neutral arm, 1 / (1 + exp(w_0 - w_1)), without overflow when the weights run apart
+        q = np.exp(-np.logaddexp(0.0, self._weights[:, 0] - self._weights[:, 1]))
         return (low + (high - low) * q).astype(np.float32)
 
     def alpha(self, observations: np.ndarray | dict[str, np.ndarray], quantiles: th.Tensor | None = None) -> np.ndarray:
