@@ -51,14 +51,18 @@ class PGMConfig:
     :param speed_scale: m/s per unit of the velocity features.
     :param coarse_weight: Weight of the coarse-head loss.
     :param min_weight: Floor ``w_min`` of the per-label confidence weights.
+
+    Default size: on 12k PlannerTeacher labels (Maritime, IAPF snapshots, 20 epochs, held-out 20 %), d_model 32 with one
+    layer matched d_model 64 with two (ungated fine accuracy 0.851 vs 0.851, coarse 0.895 vs 0.900) at 0.18 ms instead
+    of 0.66 ms per gated batch of 12 on one CPU thread (``NumpyPGM``), so it is the default.
     """
 
     n_obstacle_slots: int = 5
     n_robot_slots: int = 5
-    d_model: int = 64
+    d_model: int = 32
     n_heads: int = 4
-    n_layers: int = 2
-    d_ff: int = 128
+    n_layers: int = 1
+    d_ff: int = 64
     dropout: float = 0.0
     tau_fine: float = 0.8
     tau_coarse: float = 0.8
