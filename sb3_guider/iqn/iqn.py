@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import io
+import pathlib
 import warnings
 from collections import deque
+from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -457,6 +460,23 @@ class IQN(OffPolicyAlgorithm):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        Save the model; the CVaR level currently set on the policy (``policy.set_alpha``) is saved with it.
+
+        :param path: Where to save (a path or file-like object)
+        :param exclude: Parameters to exclude in addition to the default ones
+        :param include: Parameters to include even if they are excluded by default
+        """
+        # SB3 rebuilds the policy from policy_kwargs at load time, so the acting level must be recorded there.
+        self.policy_kwargs = {**self.policy_kwargs, "alpha": self.policy.alpha}
+        super().save(path, exclude, include)
 
     def _excluded_save_params(self) -> list[str]:
         return super()._excluded_save_params() + ["quantile_net", "quantile_net_target", "ep_collision_buffer"]  # noqa: RUF005

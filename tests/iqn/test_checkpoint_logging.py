@@ -55,3 +55,15 @@ def test_rollout_success_and_collision_rates_are_logged(tmp_path):
     collision_rate = float(rows[-1]["rollout/collision_rate"])
     expected = np.mean(list(model.ep_collision_buffer))
     assert 0.0 <= collision_rate <= 1.0 and collision_rate == np.float64(expected)
+
+
+def test_the_acting_cvar_level_is_saved_with_the_model(tmp_path):
+    model = make_model(MultiRobotVecEnv(scenario=SCENARIO, n_worlds=1, seed=0))
+    model.policy.set_alpha(0.3)
+    model.save(tmp_path / "alpha.zip")
+    loaded = IQN.load(tmp_path / "alpha.zip")
+    assert loaded.policy.alpha == 0.3
+    per_slot = np.array([0.2, 0.5, 1.0], dtype=np.float32)
+    model.policy.set_alpha(per_slot)
+    model.save(tmp_path / "alpha_slots.zip")
+    np.testing.assert_array_equal(IQN.load(tmp_path / "alpha_slots.zip").policy.alpha, per_slot)
