@@ -56,7 +56,9 @@ class SandboxLimits:
     n_situations: int = 200
     seed: int = 0
     timing_calls: int = 200
-    max_call_us: float = 50.0
+    # The seed library runs at 1.5-19 us per call and a 10k-iteration loop at several hundred: 100 us keeps both
+    # clear by a margin that survives a loaded machine (a verdict that flips with load would also break GA determinism).
+    max_call_us: float = 100.0
 
 
 @dataclass(frozen=True)
