@@ -34,6 +34,7 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_guider.commands import file_digest
+from sb3_guider.common.callbacks import LearningCurveCallback
 
 #: Preset keys that configure the run rather than the algorithm.
 RUN_KEYS = ("n_timesteps", "n_slots", "stage_steps")
@@ -73,6 +74,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--percentile", type=float, default=90.0, help="uncertainty trigger percentile of the guidance")
     parser.add_argument("--tensorboard", default=None, help="tensorboard log folder")
     parser.add_argument("--checkpoint-every", type=int, default=100_000, help="slot steps between checkpoints")
+    parser.add_argument(
+        "--curve-every", type=int, default=500, help="VecEnv steps between rows of the learning curve DIR/curve.csv"
+    )
     parser.add_argument(
         "--keep-buffers", type=int, default=1, help="replay buffers kept with the newest checkpoints (0: all; ~300 MB each)"
     )
@@ -266,6 +270,8 @@ def _resolve(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"--keep-buffers must be >= 0, got {args.keep_buffers}")
     if args.checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
+    if args.curve_every < 1:
+        raise ValueError(f"--curve-every must be >= 1, got {args.curve_every}")
     if not 0.0 < args.percentile < 100.0:
         raise ValueError(f"--percentile must be in (0, 100), got {args.percentile}")
     guidance = None
@@ -383,6 +389,7 @@ def _callbacks(args: argparse.Namespace, config: dict[str, Any], venv: Any, chec
         CurriculumClockCallback(
             venv, save_freq, checkpoints, args.keep_buffers
         ),  # after the checkpoint: its JSON marks it complete
+        LearningCurveCallback(Path(args.out) / "curve.csv", args.curve_every),
     ]
     if config["guidance"] is not None:
         from sb3_guider.guidance import PGMGuidance

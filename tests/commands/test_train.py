@@ -1,4 +1,6 @@
+import itertools
 import json
+import math
 import zipfile
 from pathlib import Path
 
@@ -8,6 +10,7 @@ import torch as th
 from guider_envs import paper_curriculum
 from sb3_guider.cli import main
 from sb3_guider.commands.train import joint_steps_after, load_preset, newest_checkpoint, timesteps_for
+from sb3_guider.common.callbacks import read_curve
 from sb3_guider.guidance import PGMConfig, PolicyGuidanceModel
 
 PRESETS = Path(__file__).resolve().parents[2] / "zoo_configs" / "train"
@@ -31,9 +34,13 @@ def preset(tmp_path):
 
 def _train(out, preset, capsys, *extra):
     args = ["train", "--env", "terrestrial", "--out", str(out), "--config", str(preset), "--stage-steps", "60"]
-    code = main([*args, "--checkpoint-every", "105", *extra])
+    code = main([*args, "--checkpoint-every", "105", "--curve-every", "5", *extra])
     captured = capsys.readouterr()
     return code, (json.loads(captured.out[captured.out.index("{") :]) if code == 0 else captured.err)
+
+
+def _no_nan(row):
+    return {key: None if math.isnan(value) else value for key, value in row.items()}
 
 
 def _clock(out, steps):
@@ -49,6 +56,9 @@ def test_train_writes_checkpoints_and_resumes_from_the_newest(tmp_path, preset, 
     assert model.name == "rl_model_420_steps.zip" and buffer.is_file()
     assert clock == {"num_timesteps": 420, "joint_steps": first["joint_steps"]} and first["stage"] == 1
 
+    first_curve = read_curve(out / "curve.csv")
+    assert [row["num_timesteps"] for row in first_curve] == [105.0 * k for k in range(1, 5)]
+
     code, second = _train(out, preset, capsys, "--timesteps", "840")
     assert code == 0 and second["resumed_from"].endswith("rl_model_420_steps.zip")
     assert second["num_timesteps"] == 840 and second["stage"] == 2
@@ -61,6 +71,13 @@ def test_train_writes_checkpoints_and_resumes_from_the_newest(tmp_path, preset, 
     # one replay buffer is kept (the newest); every checkpoint keeps its model and clock
     assert [p.name for p in (out / "checkpoints").glob("*.pkl")] == ["rl_model_replay_buffer_840_steps.pkl"]
     assert len(list((out / "checkpoints").glob("rl_model_clock_*.json"))) == 8
+    # the learning curve went on from the checkpoint: one row per 105 slot steps, cumulative counts never drop
+    curve = read_curve(out / "curve.csv")
+    assert [row["num_timesteps"] for row in curve] == [105.0 * k for k in range(1, 9)]
+    assert [_no_nan(row) for row in curve[:4]] == [_no_nan(row) for row in first_curve]
+    for key in ("episodes", "successes", "collisions"):
+        assert all(a[key] <= b[key] for a, b in itertools.pairwise(curve))
+    assert curve[-1]["episodes"] > 0 and curve[-1]["stage"] == 2
 
     code, err = _train(out, preset, capsys, "--timesteps", "900", "--seed", "1")  # a different run in the same folder
     assert code == 2 and "different seed" in err

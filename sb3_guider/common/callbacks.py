@@ -1,0 +1,110 @@
+"""Training callbacks shared by the commands: the learning curve of a multi-robot run (GUIDER Fig. 4 and 6)."""
+
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+#: Columns of the learning-curve CSV, in order.
+CURVE_COLUMNS = (
+    "num_timesteps",  # SB3 timesteps (slot steps)
+    "joint_steps",  # joint world steps (the curriculum clock, Fig. 4's x axis)
+    "stage",
+    "episodes",  # robot episodes finished so far (cumulative)
+    "successes",  # of which reached their goal (cumulative, Fig. 4's "cumulative successes")
+    "collisions",  # of which collided (cumulative)
+    "mean_reward",  # mean episode reward of the robot episodes finished since the previous row
+    "success_rate",  # their success share
+    "collision_rate",  # their collision share
+)
+
+
+class LearningCurveCallback(BaseCallback):
+    """
+    Append a row of robot-episode statistics to a CSV file every ``log_every`` VecEnv steps.
+
+    One row holds the cumulative counts of finished robot episodes (each slot of a
+    :class:`~sb3_guider.MultiRobotVecEnv` is one robot) and the mean reward, success and collision shares of the
+    episodes finished since the previous row, against both step counters. This is the data of the paper's training
+    curves (Fig. 4: mean reward and cumulative successes over the curriculum; Fig. 6: the same per ``P_thres``).
+
+    Resuming: when the file exists at the start of training, rows after the model's ``num_timesteps`` (written after
+    the checkpoint being resumed from) are dropped and the cumulative counts go on from the last row kept.
+
+    :param path: The CSV file.
+    :param log_every: VecEnv steps (calls) between rows.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], log_every: int = 1000) -> None:
+        super().__init__()
+        if log_every < 1:
+            raise ValueError(f"log_every must be >= 1, got {log_every}")
+        self.path, self.log_every = Path(path), log_every
+        self._totals = {"episodes": 0, "successes": 0, "collisions": 0}
+        self._window: list[tuple[float, bool, bool]] = []  # (reward, success, collided) since the last row
+
+    def _on_training_start(self) -> None:
+        rows = read_curve(self.path) if self.path.is_file() else []
+        kept = [row for row in rows if row["num_timesteps"] <= self.num_timesteps]
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("w", newline="") as file:
+            writer = csv.writer(file)
+            writer.writerow(CURVE_COLUMNS)
+            writer.writerows([_format(row[c]) for c in CURVE_COLUMNS] for row in kept)
+        if kept:
+            self._totals = {key: int(kept[-1][key]) for key in self._totals}
+
+    def _on_step(self) -> bool:
+        for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
+            if done and "episode" in info:
+                self._window.append((float(info["episode"]["r"]), bool(info.get("is_success")), bool(info.get("collided"))))
+        if self.n_calls % self.log_every == 0:
+            self._write_row()
+        return True
+
+    def _on_training_end(self) -> None:
+        if self._window:
+            self._write_row()
+
+    def _write_row(self) -> None:
+        window = np.array(self._window, dtype=np.float64).reshape(-1, 3)  # (episodes, [reward, success, collided])
+        self._totals["episodes"] += len(window)
+        self._totals["successes"] += int(window[:, 1].sum())
+        self._totals["collisions"] += int(window[:, 2].sum())
+        venv = self.training_env
+        joint = int(getattr(venv, "joint_steps", self.num_timesteps))
+        curriculum = getattr(venv, "curriculum", None)
+        stage = curriculum.stage_index(joint) if curriculum is not None else 0
+        means = window.mean(axis=0) if len(window) else np.full(3, np.nan)
+        row = [self.num_timesteps, joint, stage, *self._totals.values(), *means]
+        with self.path.open("a", newline="") as file:
+            csv.writer(file).writerow([_format(value) for value in row])
+        self._window.clear()
+
+
+def _format(value: Any) -> str:
+    if isinstance(value, (float, np.floating)):
+        return "" if not np.isfinite(value) else f"{float(value):.6g}"
+    return str(int(value))
+
+
+def read_curve(path: str | os.PathLike[str]) -> list[dict[str, float]]:
+    """
+    Read a learning-curve CSV written by :class:`LearningCurveCallback`.
+
+    :param path: The file.
+    :return: One dict per row (empty rates read as NaN).
+    :raises ValueError: When the header is not the expected one.
+    """
+    with Path(path).open(newline="") as file:
+        reader = csv.reader(file)
+        header = next(reader, None)
+        if header is None or tuple(header) != CURVE_COLUMNS:
+            raise ValueError(f"{path}: not a learning-curve file (header {header!r}, expected {list(CURVE_COLUMNS)})")
+        rows = [dict(zip(CURVE_COLUMNS, row, strict=True)) for row in reader]
+    return [{key: float(value) if value else float("nan") for key, value in row.items()} for row in rows]
