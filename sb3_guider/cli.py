@@ -4,8 +4,8 @@
 world, saved as a PNG of the last frame and a GIF of the episode. ``guider evaluate``: run methods on an evaluation
 protocol (``zoo_configs/eval/*.yml``) and write tables and figures. ``guider evolve``: the risk-function search.
 ``guider distill``: snapshots -> teacher labels -> Policy Guidance Model -> validation (resumable stages).
-``guider train``: IQN/IEQN on the curriculum, with checkpoints, optional PGM guidance and resume. The full GUIDER
-pipeline will be ``guider reproduce``.
+``guider train``: IQN/IEQN on the curriculum, with checkpoints, optional PGM guidance and resume. ``guider
+reproduce``: the full GUIDER pipeline (distill -> train -> evolve -> evaluate -> report) as resumable stages.
 """
 
 from __future__ import annotations
@@ -23,7 +23,9 @@ from guider_envs.rendering import rollout_frames, save_episode
 from guider_envs.scripted import steer_to_goal
 from sb3_guider.baselines import IAPFController, RVOController
 from sb3_guider.commands.distill import add_distill_parser
+from sb3_guider.commands.reproduce import add_reproduce_parser
 from sb3_guider.commands.train import add_train_parser
+from sb3_guider.commands.tune import add_tune_parser
 from sb3_guider.evolution.cli import add_evolve_parser
 
 
@@ -157,6 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_evolve_parser(sub)
     add_distill_parser(sub)
     add_train_parser(sub)
+    add_tune_parser(sub)
+    add_reproduce_parser(sub)
     return parser
 
 

@@ -28,7 +28,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from sb3_guider.commands import config_hash, file_digest
+from sb3_guider.commands import StageLog, config_hash, file_digest
 
 STAGES = ("collect", "label", "train", "validate")
 #: The paper's PGM validation (GUIDER, Sec. V): coverage / accuracy of each branch and the rejection rate, in %.
@@ -72,38 +72,6 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=distill_main)
     return parser
-
-
-class StageLog:
-    """
-    ``stages.json``: finished stages with the hash of their configuration.
-
-    :param path: The file (created on the first :meth:`mark`).
-    """
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.entries: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
-
-    def finished(self, stage: str, digest: str) -> bool:
-        """Whether ``stage`` finished with this configuration hash."""
-        return self.entries.get(stage, {}).get("hash") == digest
-
-    def start(self, stage: str) -> None:
-        """Forget ``stage`` and every stage after it (a crash mid-stage must not leave them marked as finished)."""
-        for name in STAGES[STAGES.index(stage) :]:
-            self.entries.pop(name, None)
-        self._write()
-
-    def mark(self, stage: str, digest: str, config: dict[str, Any], seconds: float, info: dict[str, Any]) -> None:
-        """Record a finished stage."""
-        self.entries[stage] = {"hash": digest, "config": config, "seconds": round(seconds, 3), "finished": time.time(), **info}
-        self._write()
-
-    def _write(self) -> None:
-        tmp = self.path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self.entries, indent=2, default=str))
-        os.replace(tmp, self.path)  # atomic: a crash leaves the old or the new file, never half of one
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -243,7 +211,7 @@ def run_distill(args: argparse.Namespace) -> dict[str, Any]:
     _check_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    log = StageLog(out / "stages.json")
+    log = StageLog(out / "stages.json", STAGES)
     teacher = _teacher(args)
     progress = not args.no_progress
     snap_path, label_path, pgm_path = out / "snapshots.npz", out / "labels.sqlite", out / "pgm.pt"

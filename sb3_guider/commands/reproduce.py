@@ -1,0 +1,578 @@
+"""``guider reproduce``: the whole GUIDER pipeline as resumable stages, ending in a report beside the paper's numbers.
+
+Stages, per environment (``--env maritime|terrestrial|both``), each made of work units that are ordinary ``guider``
+sub-commands (``--dry-run`` prints them, so any unit can also be run by hand):
+
+1. ``distill``: snapshots -> PlannerTeacher labels -> Policy Guidance Model -> validation (``guider distill``);
+2. ``train``: IQN, PGM-IQN (IQN + the PGM's guidance) and IEQN on the curriculum, one unit per algorithm and seed
+   (``guider train``, with checkpoints, learning curves and TensorBoard logs);
+3. ``evolve``: the risk-function search on one fixed PGM-IQN checkpoint (``guider evolve``), then the evolved
+   function against Ada-IQN's rule and constant α on the same fitness scenarios (Table-2 style summary);
+4. ``evaluate``: every method of Table 3 and the ablations (GUIDER w/o RA, GUIDER-Ada, GUIDER-ART) on the
+   preset's protocol (``guider evaluate``; RL rows mean ± SD over the seeds);
+5. ``report``: ``OUT/report.md`` (+ ``report.json``, figures): Table 3 of the run with the paper's beside it, the
+   Fig. 4 learning curves, Fig. 5/7 plots, the PGM validation numbers, the evolved functions, the command and the
+   versions.
+
+Resuming: ``OUT/stages.json`` records every unit with the hash of its command and of its input files (PGM,
+checkpoints, evolved function). A rerun skips finished units whose hash is unchanged; a unit that was interrupted
+resumes from its own checkpoints (training checkpoints, the evolution's per-generation log, the evaluation's
+``results.jsonl``); a unit whose configuration changed is rerun after its old folder is moved aside to
+``<folder>.stale-<n>`` (nothing is deleted). A long ``paper`` run goes in pieces: ``--stages train --seeds 0 1``,
+then ``--seeds 2 3 4``, then ``--stages evolve evaluate report``.
+
+Presets (``--preset``): ``quick`` (minutes on a laptop; what ``make demo`` runs), ``paper`` (the paper's settings:
+3 x 0.5 M joint world steps, 5 seeds, 100 trials per condition, a 10 x 10 evolution; hours), or the path of a YAML
+file of the same form (``zoo_configs/reproduce/*.yml``). Relative paths inside a preset are relative to its file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from sb3_guider.commands import StageLog, config_hash, file_digest
+
+STAGES = ("distill", "train", "evolve", "evaluate", "report")
+ALGORITHMS = ("iqn", "pgm_iqn", "ieqn")
+ENVS = ("maritime", "terrestrial")
+PRESET_DIR = Path(__file__).resolve().parents[2] / "zoo_configs" / "reproduce"
+PRESET_SECTIONS: dict[str, set[str]] = {
+    "distill": {"snapshots", "epochs", "behaviour", "seed"},
+    "train": {"algos", "config", "timesteps", "stage_steps", "n_slots", "percentile", "checkpoint_every", "curve_every"},
+    "evolve": {"population", "generations", "trials", "max_steps", "workers", "seed", "checkpoint_seed", "compare_trials"},
+    "evaluate": {"protocol", "trials", "workers", "chunk_size"},
+}
+#: Table 3 rows and the ablations: label -> (evaluation registry name, the training run it needs or None).
+EVALUATED_METHODS: dict[str, tuple[str, str | None]] = {
+    "IAPF": ("iapf", None),
+    "RVO": ("rvo", None),
+    "IQN": ("iqn", "iqn"),
+    "IEQN": ("ieqn", "ieqn"),
+    "Ada-IQN": ("ada-iqn", "iqn"),
+    "ART-IQN": ("art-iqn", "iqn"),
+    "GUIDER": ("guider", "pgm_iqn"),
+    "GUIDER (w/o RA)": ("guider-wo-ra", "pgm_iqn"),
+    "GUIDER-Ada": ("guider-ada", "pgm_iqn"),
+    "GUIDER-ART": ("guider-art", "pgm_iqn"),
+}
+
+
+def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """
+    Register the ``reproduce`` sub-command.
+
+    :param subparsers: What ``ArgumentParser.add_subparsers()`` returned.
+    """
+    parser = subparsers.add_parser(
+        "reproduce",
+        help="the whole GUIDER pipeline as resumable stages, with a report (quick or paper preset)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--env", choices=[*ENVS, "both"], default="both")
+    parser.add_argument("--preset", default="quick", help="quick, paper, or a preset YAML file")
+    parser.add_argument("--out", default=None, help="output folder (default results/<preset>); a rerun resumes there")
+    parser.add_argument("--stages", nargs="+", choices=STAGES, default=None, help="run only these stages (default all)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=None, help="training seeds to run (a subset of the preset's)")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes of evolution and evaluation")
+    parser.add_argument("--dry-run", action="store_true", help="print the plan (units, status, commands) and exit")
+    parser.set_defaults(func=reproduce_main)
+    return parser
+
+
+# ---------------------------------------------------------------------- presets
+
+
+def load_reproduce_preset(preset: str) -> tuple[dict[str, Any], Path]:
+    """
+    Read and check a reproduce preset.
+
+    :param preset: ``quick``, ``paper`` (files in ``zoo_configs/reproduce/``) or the path of a YAML file.
+    :return: ``(preset, the file it came from)``; relative paths in it are resolved against that file's folder.
+    """
+    import yaml
+
+    path = Path(preset)
+    if not path.suffix:
+        path = PRESET_DIR / f"{preset}.yml"
+        if not path.is_file():
+            names = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.yml"))) if PRESET_DIR.is_dir() else ""
+            raise ValueError(f"--preset: no preset named {preset!r} (shipped: {names or 'none found'}; or give a YAML path)")
+    elif not path.is_file():
+        raise ValueError(f"--preset: no preset file {str(path)!r}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ValueError(f"--preset {path}: not valid YAML: {error}") from error
+    if not isinstance(data, dict):
+        raise ValueError(f"--preset {path}: expected a mapping, got {type(data).__name__}")
+    _check_preset(data, path)
+    return data, path
+
+
+def _check_preset(data: dict[str, Any], path: Path) -> None:
+    """Check the sections and keys of a preset; resolve its per-environment files against ``path``'s folder."""
+    unknown = sorted(set(data) - {"name", "seeds", "envs", *PRESET_SECTIONS})
+    if unknown:
+        raise ValueError(f"--preset {path}: unknown key(s) {unknown}")
+    for section, keys in PRESET_SECTIONS.items():
+        if not isinstance(data.get(section), dict):
+            raise ValueError(f"--preset {path}: missing section {section!r} (a mapping)")
+        extra = sorted(set(data[section]) - keys)
+        if extra:
+            raise ValueError(f"--preset {path}: unknown key(s) {extra} in {section!r}; allowed: {sorted(keys)}")
+    seeds = data.get("seeds")
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds):
+        raise ValueError(f"--preset {path}: seeds must be a non-empty list of non-negative integers, got {seeds!r}")
+    algos = data["train"].get("algos", list(ALGORITHMS))
+    if not isinstance(algos, list) or not set(algos) <= set(ALGORITHMS) or not algos:
+        raise ValueError(f"--preset {path}: train.algos must be a list drawn from {list(ALGORITHMS)}, got {algos!r}")
+    data["train"]["algos"] = algos
+    for section, key in (("train", "config"), ("evaluate", "protocol")):
+        per_env = data[section].get(key)
+        if not isinstance(per_env, dict) or not set(per_env) <= set(ENVS) or not per_env:
+            raise ValueError(f"--preset {path}: {section}.{key} must map environments ({', '.join(ENVS)}) to files")
+        for env, file in per_env.items():
+            resolved = (path.parent / file).resolve()
+            if not resolved.is_file():
+                raise ValueError(f"--preset {path}: {section}.{key}.{env} file {str(resolved)!r} does not exist")
+            per_env[env] = str(resolved)
+
+
+# ---------------------------------------------------------------------- work units
+
+
+@dataclass
+class Unit:
+    """
+    One resumable piece of work.
+
+    :param key: ``"<env>/<stage>/<name>"``, the entry in ``stages.json``.
+    :param stage: One of :data:`STAGES`.
+    :param argv: The ``guider`` sub-command it runs (``None`` for in-process work).
+    :param inputs: Files whose contents enter the hash (they must exist when the unit runs).
+    :param outputs: Files that must exist for the unit to count as finished.
+    :param folder: The unit's output folder (moved aside when its configuration changes).
+    :param action: In-process work run after ``argv`` (if any).
+    :param always: Rerun every time (cheap units such as the report).
+    """
+
+    key: str
+    stage: str
+    argv: list[str] | None
+    inputs: list[Path] = field(default_factory=list)
+    outputs: list[Path] = field(default_factory=list)
+    folder: Path | None = None
+    action: Callable[[], Any] | None = None
+    always: bool = False
+
+    def digest(self) -> str:
+        """Hash of the command and the input files' contents."""
+        return config_hash({"argv": self.argv, "inputs": {str(p): file_digest(str(p)) for p in self.inputs}})
+
+    def missing_inputs(self) -> list[Path]:
+        """Inputs not (yet) on disk."""
+        return [p for p in self.inputs if not p.is_file()]
+
+
+def _run_folder(out: Path, env: str, algo: str, seed: int) -> Path:
+    return out / env / "train" / f"{algo}_s{seed}"
+
+
+def plan(preset: dict[str, Any], out: Path, envs: Sequence[str], seeds: Sequence[int], workers: int | None) -> list[Unit]:
+    """
+    The work units of a run, in execution order.
+
+    :param preset: A checked preset (:func:`load_reproduce_preset`).
+    :param out: The output folder.
+    :param envs: Environments to run.
+    :param seeds: Training seeds (a subset of the preset's).
+    :param workers: Override of the evolution and evaluation worker counts.
+    """
+    units: list[Unit] = []
+    distill, train, evolve, evaluate = (preset[s] for s in ("distill", "train", "evolve", "evaluate"))
+    for env in envs:
+        root = out / env
+        pgm = root / "distill" / "pgm.pt"
+        argv = ["distill", "--env", env, "--out", str(root / "distill"), "--no-progress"]
+        argv += _flags(
+            distill, {"snapshots": "--snapshots", "epochs": "--epochs", "behaviour": "--behaviour", "seed": "--seed"}
+        )
+        units.append(Unit(f"{env}/distill", "distill", argv, outputs=[pgm, root / "distill" / "validation.json"]))
+
+        for seed in seeds:
+            for algo in train["algos"]:
+                folder = _run_folder(out, env, algo, seed)
+                argv = ["train", "--algo", "ieqn" if algo == "ieqn" else "iqn", "--env", env, "--out", str(folder)]
+                argv += ["--config", train["config"][env], "--seed", str(seed), "--tensorboard", str(root / "tensorboard")]
+                argv += _flags(
+                    train,
+                    {
+                        "timesteps": "--timesteps",
+                        "stage_steps": "--stage-steps",
+                        "n_slots": "--n-slots",
+                        "checkpoint_every": "--checkpoint-every",
+                        "curve_every": "--curve-every",
+                    },
+                )
+                inputs = []
+                if algo == "pgm_iqn":
+                    argv += ["--guidance", str(pgm), "--percentile", str(train.get("percentile", 90.0))]
+                    inputs = [pgm]
+                outputs = [folder / "final_model.zip", folder / "curve.csv"]
+                units.append(Unit(f"{env}/train/{algo}_s{seed}", "train", argv, inputs, outputs, folder))
+
+        checkpoint_seed = evolve.get("checkpoint_seed", preset["seeds"][0])
+        phase1 = _run_folder(out, env, "pgm_iqn" if "pgm_iqn" in train["algos"] else "iqn", checkpoint_seed)
+        phase1_model = phase1 / "final_model.zip"
+        folder = root / "evolve"
+        argv = ["evolve", "--env", env, "--checkpoint", str(phase1_model), "--out", str(folder)]
+        argv += _flags(
+            evolve,
+            {
+                "population": "--population",
+                "generations": "--generations",
+                "trials": "--trials",
+                "max_steps": "--max-steps",
+                "seed": "--seed",
+            },
+        )
+        argv += ["--workers", str(workers or evolve.get("workers", 1))]
+        compare = _comparison_action(env, phase1_model, folder, evolve, workers)
+        outputs = [folder / "best_risk_alpha.py", folder / "comparison.json"]
+        units.append(Unit(f"{env}/evolve", "evolve", argv, [phase1_model], outputs, folder, compare))
+
+        folder = root / "eval"
+        argv = ["evaluate", "--protocol", evaluate["protocol"][env], "--out", str(folder), "--no-progress"]
+        argv += ["--workers", str(workers or evaluate.get("workers", 1))]
+        argv += _flags(evaluate, {"trials": "--trials", "chunk_size": "--chunk-size"})
+        inputs = []
+        for label, (name, run) in EVALUATED_METHODS.items():
+            if run is None:
+                argv += ["--method-json", json.dumps({"name": name, "label": label})]
+                continue
+            if run not in train["algos"]:
+                continue
+            for seed in seeds:
+                model = _run_folder(out, env, run, seed) / "final_model.zip"
+                kwargs: dict[str, Any] = {"checkpoint": str(model)}
+                if name == "guider":
+                    kwargs["program"] = str(root / "evolve" / "best_risk_alpha.py")
+                argv += ["--method-json", json.dumps({"name": name, "kwargs": kwargs, "label": label, "seed": seed})]
+                inputs += [model] + ([Path(kwargs["program"])] if "program" in kwargs else [])
+        inputs = list(dict.fromkeys(inputs))
+        units.append(Unit(f"{env}/evaluate", "evaluate", argv, inputs, [folder / "table.md"], folder))
+
+    units.append(
+        Unit(
+            "report",
+            "report",
+            None,
+            outputs=[out / "report.md"],
+            action=lambda: write_reproduce_report(out, envs),
+            always=True,
+        )
+    )
+    return units
+
+
+def _flags(section: dict[str, Any], names: dict[str, str]) -> list[str]:
+    """Command-line flags for the keys of a preset section that are set (``None`` values are left to the command)."""
+    argv: list[str] = []
+    for key, flag in names.items():
+        if section.get(key) is not None:
+            argv += [flag, str(section[key])]
+    return argv
+
+
+def _comparison_action(
+    env: str, checkpoint: Path, folder: Path, evolve: dict[str, Any], workers: int | None
+) -> Callable[[], dict[str, Any]]:
+    """The evolved function against Ada's rule and constant α, written to ``comparison.json`` / ``.md``."""
+
+    def compare() -> dict[str, Any]:
+        from sb3_guider.evolution.compare import compare_risk_functions, comparison_markdown
+        from sb3_guider.evolution.fitness import DeploymentFitness
+
+        fitness = DeploymentFitness(
+            str(checkpoint),
+            env,
+            trials=int(evolve.get("compare_trials") or evolve.get("trials", 10)),
+            workers=workers or int(evolve.get("workers", 1)),
+            max_steps=int(evolve.get("max_steps", 360)),
+        )
+        comparison = compare_risk_functions((folder / "best_risk_alpha.py").read_text(), fitness)
+        (folder / "comparison.json").write_text(json.dumps(comparison, indent=2))
+        (folder / "comparison.md").write_text(comparison_markdown(comparison) + "\n")
+        return {"evolved_fitness": comparison["fitness_same_scenarios"]["evolved"]["fitness"]}
+
+    return compare
+
+
+# ---------------------------------------------------------------------- running
+
+
+def _status(unit: Unit, log: StageLog) -> str:
+    if unit.always:
+        return "run (always)"
+    missing = unit.missing_inputs()
+    if missing:
+        return f"waits for {missing[0]}"
+    digest = unit.digest()
+    if log.finished(unit.key, digest) and all(p.exists() for p in unit.outputs):
+        return "done"
+    previous = log.entries.get(unit.key, {}).get("hash")
+    if previous == digest:
+        return "resume"
+    if previous is not None:
+        return "rerun (configuration changed)"
+    return "run"
+
+
+def _move_aside(folder: Path) -> Path:
+    n = 1
+    while (target := folder.with_name(f"{folder.name}.stale-{n}")).exists():
+        n += 1
+    folder.rename(target)
+    return target
+
+
+def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
+    """
+    Run one unit unless it is finished; return what happened (``"skipped"``, ``"ran"``).
+
+    :raises ValueError: When an input is missing (an earlier stage has not run) or the sub-command fails.
+    """
+    from sb3_guider.cli import build_parser
+
+    status = _status(unit, log)
+    prefix = f"[reproduce {index}/{total}] {unit.key}"
+    if status == "done":
+        print(f"{prefix}: done, skipped", flush=True)
+        return "skipped"
+    if status.startswith("waits"):
+        raise ValueError(f"{unit.key} {status}: run the stages before it first (see --dry-run)")
+    digest = unit.digest()
+    previous = log.entries.get(unit.key, {}).get("hash")
+    if previous is not None and previous != digest and unit.folder is not None and unit.folder.exists():
+        print(f"{prefix}: configuration changed, old results moved to {_move_aside(unit.folder)}", flush=True)
+    print(f"{prefix}: {status} ...", flush=True)
+    if unit.argv is not None:
+        print(f"  $ guider {shlex.join(unit.argv)}", flush=True)
+    log.begin(unit.key, digest)
+    start = time.perf_counter()
+    info: dict[str, Any] = {}
+    if unit.argv is not None:
+        args = build_parser().parse_args(unit.argv)
+        code = int(args.func(args))
+        if code != 0:
+            raise ValueError(f"{unit.key}: `guider {unit.argv[0]}` exited with status {code}")
+    if unit.action is not None:
+        info = unit.action() or {}
+    seconds = time.perf_counter() - start
+    log.mark(unit.key, digest, {"argv": unit.argv}, seconds, info)
+    print(f"{prefix}: finished in {seconds:.1f} s", flush=True)
+    return "ran"
+
+
+def reproduce_main(args: argparse.Namespace) -> int:
+    """
+    ``guider reproduce``: plan, then run (or print) the units.
+
+    :param args: Parsed arguments.
+    :return: Exit status.
+    """
+    preset, preset_path = load_reproduce_preset(args.preset)
+    envs = list(ENVS) if args.env == "both" else [args.env]
+    seeds = args.seeds if args.seeds is not None else preset["seeds"]
+    unknown = sorted(set(seeds) - set(preset["seeds"]))
+    if unknown:
+        raise ValueError(f"--seeds {unknown} are not seeds of preset {preset_path.name} ({preset['seeds']})")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    out = Path(args.out or Path("results") / str(preset.get("name", preset_path.stem)))
+    units = plan(preset, out, envs, seeds, args.workers)
+    stages = set(args.stages or STAGES)
+    selected = [u for u in units if u.stage in stages]
+    log = StageLog(out / "stages.json")
+    if args.dry_run:
+        print(f"plan: preset {preset_path} -> {out} ({len(selected)} of {len(units)} units)")
+        for unit in selected:
+            print(f"- {unit.key}: {_status(unit, log)}")
+            if unit.argv is not None:
+                print(f"    guider {shlex.join(unit.argv)}")
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    command = {"argv": ["guider", *sys.argv[1:]] if sys.argv[0].endswith("guider") else sys.argv, "preset": str(preset_path)}
+    (out / "command.json").write_text(json.dumps({**command, "preset_content": preset}, indent=2))
+    start = time.perf_counter()
+    outcomes = [(u.key, run_unit(u, log, i, len(selected))) for i, u in enumerate(selected, 1)]
+    ran = sum(1 for _, what in outcomes if what == "ran")
+    print(
+        json.dumps(
+            {"out": str(out), "ran": ran, "skipped": len(outcomes) - ran, "seconds": round(time.perf_counter() - start, 1)}
+        )
+    )
+    return 0
+
+
+# ---------------------------------------------------------------------- the report
+
+
+def versions() -> dict[str, str]:
+    """Versions of the software that produced a run (and the git commit of the checkout, if any)."""
+    import numpy
+    import stable_baselines3
+    import torch
+
+    import sb3_guider
+
+    found = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "sb3_guider": sb3_guider.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "torch": torch.__version__,
+        "numpy": numpy.__version__,
+    }
+    try:
+        root = Path(__file__).resolve().parents[2]
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        if commit.returncode == 0:
+            found["git_commit"] = commit.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return found
+
+
+def _relative(path: Path, base: Path) -> str:
+    return os.path.relpath(path, base)
+
+
+def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
+    """
+    Write ``OUT/report.md``, ``OUT/report.json`` and ``OUT/figures/`` from whatever stages have finished.
+
+    :param out: The run folder.
+    :param envs: Environments to report.
+    :return: The content of ``report.json``.
+    """
+    from sb3_guider.commands.distill import format_summary
+    from sb3_guider.evaluation.curves import curves_summary, plot_learning_curves
+    from sb3_guider.evaluation.paper import paper_table3_markdown
+
+    figures = out / "figures"
+    command = json.loads((out / "command.json").read_text()) if (out / "command.json").is_file() else {}
+    report: dict[str, Any] = {"generated": datetime.now(timezone.utc).isoformat(timespec="seconds"), "versions": versions()}
+    report["command"] = command.get("argv")
+    lines = [
+        "# GUIDER reproduction report",
+        "",
+        f"Generated {report['generated']} by `{shlex.join(report['command'] or ['guider', 'reproduce'])}`"
+        f" (preset `{command.get('preset', '?')}`).",
+        "",
+        "Versions: " + ", ".join(f"{k} {v}" for k, v in report["versions"].items()),
+        "",
+    ]
+    for env in envs:
+        root = out / env
+        section: dict[str, Any] = {}
+        lines += [f"## {env.capitalize()}", ""]
+
+        validation = root / "distill" / "validation.json"
+        lines += ["### Policy Guidance Model (held-out teacher labels)", ""]
+        if validation.is_file():
+            section["pgm_validation"] = json.loads(validation.read_text())
+            lines += ["```", format_summary(section["pgm_validation"]), "```", ""]
+        else:
+            lines += ["(distill stage not run)", ""]
+
+        groups: dict[str, list[Path]] = {}
+        for algo, label in (("iqn", "IQN"), ("pgm_iqn", "PGM-IQN"), ("ieqn", "IEQN")):
+            curves = sorted((root / "train").glob(f"{algo}_s*/curve.csv")) if (root / "train").is_dir() else []
+            curves = [c for c in curves if ".stale-" not in str(c)]
+            if curves:
+                groups[label] = curves
+        lines += ["### Training curves (Fig. 4 style)", ""]
+        if groups:
+            section["training"] = curves_summary(groups)
+            try:
+                figure = plot_learning_curves(groups, figures / f"{env}_fig4_training.png", title=f"{env}: training")
+                lines += [f"![training curves]({_relative(figure, out)})", ""]
+            except ValueError as error:  # a curve too short to plot: the table still says what there is
+                lines += [f"(no figure: {error})", ""]
+            lines += [_curves_table(section["training"]), ""]
+        else:
+            lines += ["(train stage not run)", ""]
+
+        evolve = root / "evolve"
+        lines += ["### Evolved risk function (Table 2 style)", ""]
+        if (evolve / "best_risk_alpha.py").is_file():
+            lines += ["```python", (evolve / "best_risk_alpha.py").read_text().rstrip(), "```", ""]
+            if (evolve / "report.json").is_file():
+                evo = json.loads((evolve / "report.json").read_text())
+                section["evolution"] = {k: evo.get(k) for k in ("best", "discarded_share")}
+                lines += [
+                    f"Discarded by validation: {100 * float(evo.get('discarded_share') or 0.0):.1f} % (paper: 3.5 %).",
+                    "",
+                ]
+            if (evolve / "comparison.md").is_file():
+                section["comparison"] = json.loads((evolve / "comparison.json").read_text())
+                lines += [(evolve / "comparison.md").read_text().rstrip(), ""]
+            if (evolve / "fitness.png").is_file():
+                lines += [f"![fitness per generation]({_relative(evolve / 'fitness.png', out)})", ""]
+        else:
+            lines += ["(evolve stage not run)", ""]
+
+        lines += ["### Table 3: this run", ""]
+        table = root / "eval" / "table.md"
+        if table.is_file():
+            lines += [table.read_text().rstrip(), ""]
+            for name, caption in (
+                ("fig5_metrics.png", "metrics vs robots (Fig. 5 style)"),
+                ("fig7_trajectories.png", "trajectories (Fig. 7 style)"),
+            ):
+                if (root / "eval" / name).is_file():
+                    lines += [f"![{caption}]({_relative(root / 'eval' / name, out)})", ""]
+        else:
+            lines += ["(evaluate stage not run)", ""]
+        lines += [
+            "### Table 3: the paper (100 trials per condition, RL rows over 5 seeds)",
+            "",
+            paper_table3_markdown(env),
+            "",
+        ]
+        report[env] = section
+    (out / "report.md").write_text("\n".join(lines))
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=str))
+    return report
+
+
+def _curves_table(summary: dict[str, Any]) -> str:
+    lines = [
+        "| Run | seeds | final mean reward | final success rate | final collision rate | cumulative successes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, entry in summary.items():
+        cells = [
+            f"{entry['mean_reward']['mean']:.2f} ± {entry['mean_reward']['std']:.2f}",
+            f"{100 * entry['success_rate']['mean']:.1f} ± {100 * entry['success_rate']['std']:.1f} %",
+            f"{100 * entry['collision_rate']['mean']:.1f} ± {100 * entry['collision_rate']['std']:.1f} %",
+            f"{entry['successes']['mean']:.0f} ± {entry['successes']['std']:.0f}",
+        ]
+        lines.append(f"| {label} | {entry['n_runs']} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Final values: mean of the last 10 curve rows of each seed (robot episodes during training, exploration on).")
+    return "\n".join(lines)

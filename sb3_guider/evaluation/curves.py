@@ -1,0 +1,138 @@
+"""Learning curves of training runs (``guider train``'s ``curve.csv``): mean and spread over seeds, GUIDER Fig. 4/6."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_guider.common.callbacks import read_curve
+
+#: Curve columns that can be plotted, with their axis labels.
+CURVE_METRICS = {
+    "mean_reward": "mean episode reward (robot)",
+    "success_rate": "success rate (robot episodes)",
+    "collision_rate": "collision rate (robot episodes)",
+    "successes": "cumulative successes",
+}
+
+
+def curve_statistics(
+    paths: Sequence[str | os.PathLike[str]], metric: str, n_points: int = 60, smooth: int = 5
+) -> dict[str, np.ndarray]:
+    """
+    Mean and standard deviation over runs (seeds) of one curve metric on a common joint-step grid.
+
+    Each run is first smoothed with a trailing moving average of ``smooth`` rows (windowed rates are noisy), then
+    interpolated linearly onto ``n_points`` joint world steps up to the shortest run's last step.
+
+    :param paths: ``curve.csv`` files, one per seed.
+    :param metric: A key of :data:`CURVE_METRICS`.
+    :param n_points: Grid size.
+    :param smooth: Moving-average window in rows (1: none; not applied to the cumulative ``successes``).
+    :return: ``{"joint_steps": (n_points,), "mean": (n_points,), "std": (n_points,), "n_runs": ()}``.
+    """
+    if metric not in CURVE_METRICS:
+        raise ValueError(f"unknown curve metric {metric!r}; choose from {sorted(CURVE_METRICS)}")
+    if not paths:
+        raise ValueError("no curve files given")
+    runs = []
+    for path in paths:
+        rows = read_curve(path)
+        if len(rows) < 2:
+            raise ValueError(f"{path}: fewer than two rows, nothing to plot")
+        x = np.array([r["joint_steps"] for r in rows])  # (rows,)
+        y = np.array([r[metric] for r in rows])  # (rows,), NaN where no episode finished in the window
+        y = _nan_fill(y)
+        if smooth > 1 and metric != "successes":
+            kernel = np.ones(smooth)
+            y = np.convolve(y, kernel, mode="full")[: len(y)] / np.convolve(np.ones_like(y), kernel, mode="full")[: len(y)]
+        runs.append((x, y))
+    stop = min(x[-1] for x, _ in runs)
+    grid = np.linspace(min(x[0] for x, _ in runs), stop, n_points)  # (n_points,)
+    values = np.stack([np.interp(grid, x, y) for x, y in runs])  # (runs, n_points)
+    return {"joint_steps": grid, "mean": values.mean(axis=0), "std": values.std(axis=0), "n_runs": np.array(len(runs))}
+
+
+def _nan_fill(y: np.ndarray) -> np.ndarray:
+    """Carry the last finite value forward (and the first one backward) over windows without finished episodes."""
+    finite = np.isfinite(y)
+    if not finite.any():
+        return np.zeros_like(y)
+    idx = np.where(finite, np.arange(len(y)), 0)
+    np.maximum.accumulate(idx, out=idx)
+    filled = y[idx]
+    filled[: np.argmax(finite)] = y[np.argmax(finite)]
+    return filled
+
+
+def final_values(paths: Sequence[str | os.PathLike[str]], metric: str, last_rows: int = 10) -> list[float]:
+    """Per run: the mean of ``metric`` over its last ``last_rows`` rows (the last row for cumulative ``successes``)."""
+    out = []
+    for path in paths:
+        rows = read_curve(path)
+        tail = rows[-1:] if metric == "successes" else rows[-last_rows:]
+        values = [r[metric] for r in tail if np.isfinite(r[metric])]
+        out.append(float(np.mean(values)) if values else float("nan"))
+    return out
+
+
+def plot_learning_curves(
+    groups: Mapping[str, Sequence[str | os.PathLike[str]]],
+    path: str | os.PathLike[str],
+    metrics: Sequence[str] = ("mean_reward", "successes", "collision_rate"),
+    stage_starts: Sequence[int] = (),
+    title: str | None = None,
+) -> Path:
+    """
+    GUIDER Fig. 4 / Fig. 6 style figure: one panel per metric, one line per group (mean over its seeds) with a
+    ±1 SD band, dashed lines where curriculum stages begin.
+
+    :param groups: Label -> ``curve.csv`` files (one per seed), e.g. ``{"IQN": [...], "PGM-IQN": [...]}``.
+    :param path: Output image.
+    :param metrics: Keys of :data:`CURVE_METRICS`.
+    :param stage_starts: Joint world steps where a curriculum stage begins (the first, 0, is not drawn).
+    :param title: Figure title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.8 * len(metrics), 3.6), squeeze=False)
+    for ax, metric in zip(axes[0], metrics, strict=True):
+        for label, paths in groups.items():
+            stats = curve_statistics(paths, metric)
+            (line,) = ax.plot(stats["joint_steps"], stats["mean"], label=f"{label} (n={int(stats['n_runs'])})")
+            low, high = stats["mean"] - stats["std"], stats["mean"] + stats["std"]
+            ax.fill_between(stats["joint_steps"], low, high, color=line.get_color(), alpha=0.2)
+        for start in stage_starts:
+            if start > 0:
+                ax.axvline(start, color="grey", linestyle="--", linewidth=0.8)
+        ax.set_xlabel("joint world steps")
+        ax.set_ylabel(CURVE_METRICS[metric])
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def curves_summary(groups: Mapping[str, Sequence[str | os.PathLike[str]]]) -> dict[str, Any]:
+    """Per group: final mean reward, success and collision rate, cumulative successes (mean, SD and per seed)."""
+    summary: dict[str, Any] = {}
+    for label, paths in groups.items():
+        entry = {}
+        for metric in ("mean_reward", "success_rate", "collision_rate", "successes"):
+            values = final_values(paths, metric)
+            entry[metric] = {"mean": float(np.nanmean(values)), "std": float(np.nanstd(values)), "runs": values}
+        summary[label] = {"n_runs": len(paths), **entry}
+    return summary

@@ -1,0 +1,127 @@
+import json
+import re
+
+import pytest
+import torch as th
+import yaml
+
+from sb3_guider.cli import main
+from sb3_guider.commands.reproduce import load_reproduce_preset
+
+TINY_TRAIN = "buffer_size: 5000\nlearning_starts: 100\ntarget_update_interval: 200\ntrain_freq: 20\n"
+# one condition of the quick protocol's seeds, short episodes
+TINY_PROTOCOL = """
+name: tiny
+world: maritime
+defaults: {obstacles: 4, vortices: 4, min_start_goal: 40.0, max_steps: 40, trials: 1}
+conditions:
+  - {robots: 3, seeds: [2903000, 2904000]}
+"""
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def _preset(tmp_path, **changes):
+    (tmp_path / "tiny_train.yml").write_text(TINY_TRAIN)
+    (tmp_path / "tiny_eval.yml").write_text(TINY_PROTOCOL)
+    preset = {
+        "name": "tiny",
+        "seeds": [0],
+        "distill": {"snapshots": 40, "epochs": 1, "behaviour": "iapf", "seed": 0},
+        "train": {
+            "algos": ["pgm_iqn"],  # IQN rows need their own run; one run keeps the test short
+            "config": {"maritime": "tiny_train.yml"},
+            "timesteps": 420,
+            "stage_steps": 60,
+            "n_slots": 21,
+            "checkpoint_every": 210,
+            "curve_every": 2,
+        },
+        "evolve": {"population": 2, "generations": 1, "trials": 1, "max_steps": 20, "workers": 1, "compare_trials": 1},
+        "evaluate": {"protocol": {"maritime": "tiny_eval.yml"}, "trials": 1, "workers": 1},
+    }
+    for section, values in changes.items():
+        preset[section] = {**preset[section], **values} if isinstance(values, dict) else values
+    path = tmp_path / "tiny.yml"
+    path.write_text(yaml.safe_dump(preset))
+    return path
+
+
+def _reproduce(preset, out, capsys, *extra):
+    code = main(["reproduce", "--env", "maritime", "--preset", str(preset), "--out", str(out), *extra])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_reproduce_runs_every_stage_then_skips_and_reruns_only_what_changed(tmp_path, capsys):
+    preset, out = _preset(tmp_path), tmp_path / "run"
+    code, stdout, err = _reproduce(preset, out, capsys)
+    assert code == 0, err
+    report = (out / "report.md").read_text()
+    headings = ("Policy Guidance Model", "Training curves", "Evolved risk function", "Table 3: this run", "Table 3: the paper")
+    assert all(heading in report for heading in headings)
+    assert "not run" not in report  # every stage produced its section
+    # this run's rows (only the trained algorithm's methods) and the paper's beside them
+    assert "| GUIDER |" in report and "| IQN |" not in report and "| IAPF | 25.70%" in report
+    assert (out / "figures" / "maritime_fig4_training.png").is_file()
+    data = json.loads((out / "report.json").read_text())
+    assert set(data["maritime"]["training"]) == {"PGM-IQN"}
+    assert data["versions"]["torch"] == th.__version__
+    comparison = json.loads((out / "maritime" / "evolve" / "comparison.json").read_text())
+    assert {"evolved", "ada", "alpha=0.25", "alpha=0.5", "alpha=1.0"} == set(comparison["fitness_same_scenarios"])
+
+    # a rerun skips every finished unit (the report is rebuilt)
+    code, stdout, _ = _reproduce(preset, out, capsys)
+    assert code == 0 and stdout.count("done, skipped") == 4
+    assert json.loads(stdout.strip().splitlines()[-1])["ran"] == 1
+
+    # a changed evaluation setting reruns the evaluation only; its old results are moved aside, not deleted
+    changed = _preset(tmp_path, evaluate={"trials": 2})
+    code, stdout, _ = _reproduce(changed, out, capsys, "--stages", "evaluate")
+    assert code == 0 and "configuration changed" in stdout
+    assert (out / "maritime" / "eval.stale-1" / "table.md").is_file() and (out / "maritime" / "eval" / "table.md").is_file()
+    log = json.loads((out / "stages.json").read_text())
+    assert all("finished" in entry for entry in log.values())
+
+
+def test_reproduce_dry_run_prints_the_plan_without_running(tmp_path, capsys):
+    preset, out = _preset(tmp_path), tmp_path / "run"
+    code, stdout, _ = _reproduce(preset, out, capsys, "--dry-run")
+    assert code == 0 and not out.exists()
+    assert "maritime/distill: run" in stdout and "maritime/train/pgm_iqn_s0: waits for" in stdout
+    assert "guider train --algo iqn --env maritime" in stdout and "--guidance" in stdout
+    assert stdout.count("\n- ") == 5  # distill, train, evolve, evaluate, report
+
+
+def test_a_stage_whose_inputs_are_missing_names_what_to_run_first(tmp_path, capsys):
+    code, _, err = _reproduce(_preset(tmp_path), tmp_path / "run", capsys, "--stages", "evolve")
+    assert code == 2 and "waits for" in err and "pgm_iqn_s0/final_model.zip" in err
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"seeds": []}, "seeds must be a non-empty list"),
+        ({"train": {"algos": ["dqn"]}}, "train.algos"),
+        ({"train": {"batch": 3}}, "unknown key(s) ['batch'] in 'train'"),
+        ({"evaluate": {"protocol": {"maritime": "missing.yml"}}}, "does not exist"),
+        ({"evaluate": {"protocol": {"mars": "x.yml"}}}, "must map environments"),
+    ],
+)
+def test_bad_presets_are_rejected_with_the_problem_named(tmp_path, changes, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        load_reproduce_preset(str(_preset(tmp_path, **changes)))
+
+
+def test_shipped_presets_load_and_unknown_names_are_listed():
+    for name in ("quick", "laptop", "paper"):
+        preset, path = load_reproduce_preset(name)
+        assert path.name == f"{name}.yml" and set(preset["train"]["config"]) == {"maritime", "terrestrial"}
+    with pytest.raises(ValueError, match="shipped: laptop, paper, quick"):
+        load_reproduce_preset("nope")
