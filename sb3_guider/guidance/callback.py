@@ -27,7 +27,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import PyTorchObs
 
 from sb3_guider.guidance.mixing import MixMode, UncertaintyTrigger, linear_lambda, mix_q
-from sb3_guider.guidance.pgm import BRANCH_COARSE, BRANCH_FINE, BRANCH_NONE, PolicyGuidanceModel
+from sb3_guider.guidance.pgm import BRANCH_COARSE, BRANCH_FINE, BRANCH_NONE, NumpyPGM, PolicyGuidanceModel
 from sb3_guider.iqn.policies import IQNPolicy, quantile_uncertainty
 
 
@@ -87,6 +87,7 @@ class PGMGuidance(BaseCallback):
         if not isinstance(policy.pgm, PolicyGuidanceModel):
             raise ValueError("no PGM given and the model's policy holds none")
         self.pgm = policy.pgm
+        self.numpy_pgm = NumpyPGM(self.pgm)  # frozen during training, so one conversion serves the whole run
         # SB3 rebuilds the policy from the model's policy_kwargs at load time: record the PGM's config there, so
         # IQN.load constructs it and fills its weights from the saved state dict.
         self.model.policy_kwargs = {**self.model.policy_kwargs, "pgm_config": policy.pgm_config}
@@ -111,16 +112,23 @@ class PGMGuidance(BaseCallback):
             return q_values  # not the collection batch (e.g. a single observation): unguided
         with th.no_grad():
             active = np.flatnonzero((obs.abs().sum(dim=-1) > 0).cpu().numpy())  # inactive slots have zero obs
-            fire = np.zeros(len(q_values), dtype=bool)
             if len(active) == 0:
                 return q_values
-            uncertainty = quantile_uncertainty(self.policy.risk_neutral_quantiles(obs))  # (B,)
-            fire[active] = self.trigger.update(uncertainty[active].cpu().numpy(), active)
+            uncertainty = quantile_uncertainty(self.policy.risk_neutral_quantiles(obs[active]))  # (n_active,)
+            fire = np.zeros(len(q_values), dtype=bool)
+            fire[active] = self.trigger.update(uncertainty.cpu().numpy(), active)
             lam = float(self.schedule(self.model._current_progress_remaining))
-            prior, branch = self.pgm.guidance(obs, self.tau_fine, self.tau_coarse)  # (B, A), (B,)
+            # the PGM runs on the triggered rows only (about 1 - P_thres of them), in numpy: per-step cost stays
+            # a fraction of the acting forward pass
+            prior = th.zeros_like(q_values)  # (B, A); weight 0 leaves untriggered rows unguided
+            branch = np.full(len(q_values), BRANCH_NONE)
+            rows = np.flatnonzero(fire)
+            if len(rows):
+                prior_rows, branch[rows] = self.numpy_pgm.guidance(obs[rows].cpu().numpy(), self.tau_fine, self.tau_coarse)
+                prior[rows] = th.as_tensor(prior_rows, dtype=q_values.dtype, device=q_values.device)
             weights = th.as_tensor(lam * fire, dtype=q_values.dtype, device=q_values.device)  # (B,)
-            guided = mix_q(q_values, prior.to(q_values.device), weights, self.mode)
-        self._record(fire, active, branch.cpu().numpy(), lam, q_values, guided)
+            guided = mix_q(q_values, prior, weights, self.mode)
+        self._record(fire, active, branch, lam, q_values, guided)
         return guided
 
     def _record(
@@ -129,7 +137,7 @@ class PGMGuidance(BaseCallback):
         logger = self.model.logger
         logger.record_mean("guidance/trigger_rate", float(fire[active].mean()))
         logger.record("guidance/lambda", lam)
-        thresholds = self.trigger.thresholds()[active] if self.trigger is not None else np.array([])
+        thresholds = self.trigger.last_thresholds[active] if self.trigger is not None else np.array([])
         if np.isfinite(thresholds).any():
             logger.record_mean("guidance/threshold", float(thresholds[np.isfinite(thresholds)].mean()))
         if fire.any():

@@ -43,15 +43,22 @@ class UncertaintyTrigger:
         self.n_slots, self.window, self.percentile, self.min_history = n_slots, window, percentile, min_history
         self.values = np.full((n_slots, window), np.nan)  # ring buffers, NaN = empty
         self.counts = np.zeros(n_slots, dtype=np.int64)  # values ever pushed (position = count % window)
+        self.last_thresholds = np.full(n_slots, np.inf)
 
     def thresholds(self) -> np.ndarray:
         """Current ``tau_thres`` per slot ``(n_slots,)``; ``+inf`` where the window holds fewer than ``min_history``."""
-        filled = np.minimum(self.counts, self.window)
-        out = np.full(self.n_slots, np.inf)
+        filled = np.minimum(self.counts, self.window)  # (n_slots,)
         ready = filled >= self.min_history
-        if ready.any():
-            out[ready] = np.nanpercentile(self.values[ready], self.percentile, axis=1)
-        return out
+        # numpy's "linear" percentile of each row's filled values, for all rows at once (np.nanpercentile loops
+        # over rows in Python, ~40x slower at 21 x 100, and this runs at every collection step)
+        ordered = np.sort(self.values, axis=1)  # (n_slots, window), NaN (empty) last
+        position = self.percentile / 100.0 * (np.maximum(filled, 1) - 1)  # (n_slots,)
+        low = np.floor(position).astype(np.int64)
+        high = np.minimum(low + 1, np.maximum(filled - 1, 0))
+        rows = np.arange(self.n_slots)
+        lower, upper = ordered[rows, low], ordered[rows, high]
+        value = lower + (upper - lower) * (position - low)
+        return np.where(ready, value, np.inf)
 
     def update(self, uncertainty: np.ndarray | th.Tensor, slots: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
         """
@@ -65,7 +72,8 @@ class UncertaintyTrigger:
         idx = np.arange(self.n_slots) if slots is None else np.asarray(slots, dtype=np.int64)
         if u.shape != idx.shape:
             raise ValueError(f"got {u.shape} values for {idx.shape} slots")
-        fire = u > self.thresholds()[idx]
+        self.last_thresholds = self.thresholds()  # (n_slots,), what the values were tested against (for logging)
+        fire = u > self.last_thresholds[idx]
         self.values[idx, self.counts[idx] % self.window] = u
         self.counts[idx] += 1
         return fire

@@ -20,6 +20,21 @@ def test_rolling_percentile_matches_numpy():
     assert np.allclose(trigger.thresholds(), [np.percentile(h[-100:], 90) for h in history])
 
 
+@pytest.mark.parametrize("percentile", [0.0, 80.0, 85.0, 90.0, 95.0, 100.0])
+def test_vectorised_thresholds_equal_nanpercentile_on_partly_filled_windows(percentile):
+    rng = np.random.default_rng(int(percentile))
+    trigger = UncertaintyTrigger(n_slots=21, window=100, percentile=percentile, min_history=10)
+    for _ in range(250):  # slots fill at different rates, windows wrap around
+        slots = rng.choice(21, size=rng.integers(1, 22), replace=False)
+        trigger.update(rng.random(len(slots)), slots)
+        filled = np.minimum(trigger.counts, 100)
+        expected = np.full(21, np.inf)
+        ready = filled >= 10
+        if ready.any():
+            expected[ready] = np.nanpercentile(trigger.values[ready], percentile, axis=1)
+        np.testing.assert_allclose(trigger.thresholds(), expected)
+
+
 def test_trigger_only_above_threshold_and_per_slot():
     trigger = UncertaintyTrigger(n_slots=3, window=5, percentile=90.0, min_history=5)
     for _ in range(5):
