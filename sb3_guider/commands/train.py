@@ -80,6 +80,14 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument(
         "--keep-buffers", type=int, default=1, help="replay buffers kept with the newest checkpoints (0: all; ~300 MB each)"
     )
+    parser.add_argument(
+        "--eval-every",
+        type=int,
+        default=0,
+        help="slot steps between evaluations on validation scenarios (TensorBoard eval/*, DIR/best/); 0: none",
+    )
+    parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
+    parser.add_argument("--log-interval", type=int, default=200, help="robot episodes between log dumps (SB3's log_interval)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--verbose", type=int, default=0)
     parser.set_defaults(func=train_main)
@@ -272,6 +280,13 @@ def _resolve(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
     if args.curve_every < 1:
         raise ValueError(f"--curve-every must be >= 1, got {args.curve_every}")
+    for flag, value, low in (
+        ("--eval-every", args.eval_every, 0),
+        ("--eval-episodes", args.eval_episodes, 1),
+        ("--log-interval", args.log_interval, 1),
+    ):
+        if value < low:
+            raise ValueError(f"{flag} must be >= {low}, got {value}")
     if not 0.0 < args.percentile < 100.0:
         raise ValueError(f"--percentile must be in (0, 100), got {args.percentile}")
     guidance = None
@@ -362,6 +377,7 @@ def run_train(args: argparse.Namespace) -> dict[str, Any]:
             callback=_callbacks(args, config, venv, checkpoints),
             reset_num_timesteps=resumed_from is None,
             tb_log_name=args.algo.upper(),
+            log_interval=args.log_interval,
         )
     else:
         print(f"[train] already at {model.num_timesteps:,} >= {total:,} timesteps; nothing to learn")
@@ -395,6 +411,17 @@ def _callbacks(args: argparse.Namespace, config: dict[str, Any], venv: Any, chec
         from sb3_guider.guidance import PGMGuidance
 
         callbacks.append(PGMGuidance(config["guidance"]["path"], percentile=args.percentile, verbose=args.verbose))
+    if args.eval_every > 0:  # evaluations do not change training (tested), so they stay out of run.json
+        from sb3_guider.evaluation import GuiderEvalCallback
+
+        callbacks.append(
+            GuiderEvalCallback(
+                eval_freq=max(args.eval_every // config["n_slots"], 1),  # slot steps -> VecEnv steps
+                n_eval_episodes=args.eval_episodes,
+                best_model_save_path=Path(args.out) / "best",
+                verbose=args.verbose,
+            )
+        )
     return callbacks
 
 

@@ -3,8 +3,10 @@
 ``evaluate(methods, protocol, workers=...)`` runs every method on the identical scenarios of a protocol
 (``zoo_configs/eval/*.yml``) and returns :class:`EvaluationResults`; :func:`write_report` writes the CSV/JSON
 files, the Markdown tables (paper Table 3 format) and the figures. ``guider evaluate`` does both.
+:class:`GuiderEvalCallback` logs the same metrics on validation scenarios during training.
 """
 
+from sb3_guider.evaluation.callback import GuiderEvalCallback
 from sb3_guider.evaluation.methods import MethodSpec, Predictor, as_spec, method_factory, register_method, registered_methods
 from sb3_guider.evaluation.metrics import METRICS, EpisodeRecord, Summary, condition_metrics, summarise
 from sb3_guider.evaluation.protocol import Condition, Protocol, load_protocol, protocol_from_dict
@@ -34,6 +36,7 @@ __all__ = [
     "Condition",
     "EpisodeRecord",
     "EvaluationResults",
+    "GuiderEvalCallback",
     "MethodSpec",
     "Predictor",
     "Protocol",
