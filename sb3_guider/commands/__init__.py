@@ -2,7 +2,9 @@
 
 ``guider distill`` (:mod:`sb3_guider.commands.distill`): collect snapshots, label them, train and validate the
 Policy Guidance Model, as resumable stages. ``guider train`` (:mod:`sb3_guider.commands.train`): train IQN or IEQN
-on the curriculum with checkpoints, optional PGM guidance and resume.
+on the curriculum with checkpoints, optional PGM guidance and resume. ``guider tune``
+(:mod:`sb3_guider.commands.tune`): Optuna studies of the guidance settings. ``guider reproduce``
+(:mod:`sb3_guider.commands.reproduce`): the whole pipeline as resumable units, with a report.
 
 Each module exposes ``add_<name>_parser(subparsers)``; heavy imports (torch, SB3) happen inside the command, so that
 ``guider --help`` stays fast.

@@ -325,6 +325,49 @@ def _check_run_file(out: Path, config: dict[str, Any]) -> None:
     path.write_text(json.dumps(config, indent=2))
 
 
+def curriculum_vec_env(env: str, n_slots: int, stage_steps: int, seed: int) -> Any:
+    """A :class:`~sb3_guider.MultiRobotVecEnv` on the paper's curriculum (Table 1) with ``stage_steps`` per stage."""
+    from guider_envs import paper_curriculum
+    from sb3_guider import MultiRobotVecEnv
+
+    curriculum = paper_curriculum(currents=env == "maritime", stage_steps=stage_steps)
+    return MultiRobotVecEnv(env, curriculum=curriculum, n_slots=n_slots, seed=seed)
+
+
+def build_model(
+    algo: str,
+    venv: Any,
+    hyperparameters: dict[str, Any],
+    seed: int,
+    device: str = "cpu",
+    verbose: int = 0,
+    tensorboard_log: str | None = None,
+) -> Any:
+    """
+    A fresh IQN/IEQN with Lin et al.'s network and the masked replay buffer on a multi-robot VecEnv.
+
+    :param algo: ``"iqn"`` or ``"ieqn"``.
+    :param venv: The training :class:`~sb3_guider.MultiRobotVecEnv`.
+    :param hyperparameters: Constructor arguments (a preset's; a YAML list ``train_freq`` becomes a tuple).
+    :param seed: Seed of the algorithm.
+    :param device: Torch device.
+    :param verbose: Verbosity.
+    :param tensorboard_log: TensorBoard folder, or ``None``.
+    """
+    from sb3_guider import MultiRobotReplayBuffer
+
+    return algorithm_class(algo)(
+        "MultiRobotPolicy",
+        venv,
+        replay_buffer_class=MultiRobotReplayBuffer,
+        tensorboard_log=tensorboard_log,
+        seed=seed,
+        device=device,
+        verbose=verbose,
+        **{k: tuple(v) if k == "train_freq" and isinstance(v, list) else v for k, v in hyperparameters.items()},
+    )
+
+
 def run_train(args: argparse.Namespace) -> dict[str, Any]:
     """
     Build (or resume) and train the model; save ``DIR/final_model.zip``.
@@ -336,33 +379,22 @@ def run_train(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
     _check_run_file(out, config)
 
-    from guider_envs import paper_curriculum
-    from sb3_guider import MultiRobotReplayBuffer, MultiRobotVecEnv
-
-    curriculum = paper_curriculum(currents=args.env == "maritime", stage_steps=config["stage_steps"])
     n_slots, total = config["n_slots"], config["n_timesteps"]
-    venv = MultiRobotVecEnv(args.env, curriculum=curriculum, n_slots=n_slots, seed=args.seed)
-    cls = algorithm_class(args.algo)
+    venv = curriculum_vec_env(args.env, n_slots, config["stage_steps"], args.seed)
+    curriculum = venv.curriculum
     checkpoints = out / "checkpoints"
     latest = newest_checkpoint(checkpoints)
     resumed_from = None
     if latest is not None:
         model_path, buffer_path, clock = latest
         venv.joint_steps = clock["joint_steps"]  # before the reset in learn(): the worlds are built at this stage
-        model = cls.load(model_path, env=venv, device=args.device, tensorboard_log=args.tensorboard)
+        model = algorithm_class(args.algo).load(model_path, env=venv, device=args.device, tensorboard_log=args.tensorboard)
         model.load_replay_buffer(buffer_path)
         resumed_from = str(model_path)
         print(f"[train] resuming from {model_path} ({model.num_timesteps} timesteps, {venv.joint_steps} joint world steps)")
     else:
-        model = cls(
-            "MultiRobotPolicy",
-            venv,
-            replay_buffer_class=MultiRobotReplayBuffer,
-            tensorboard_log=args.tensorboard,
-            seed=args.seed,
-            device=args.device,
-            verbose=args.verbose,
-            **{k: tuple(v) if k == "train_freq" and isinstance(v, list) else v for k, v in config["hyperparameters"].items()},
+        model = build_model(
+            args.algo, venv, config["hyperparameters"], args.seed, args.device, args.verbose, tensorboard_log=args.tensorboard
         )
     full = timesteps_for(len(curriculum) * config["stage_steps"], n_slots, curriculum)
     print(

@@ -56,7 +56,16 @@ from optuna.distributions import BaseDistribution
 from optuna.trial import FrozenTrial, TrialState
 
 from sb3_guider.commands import config_hash, file_digest
-from sb3_guider.commands.train import RESERVED_KEYS, RUN_DEFAULTS, RUN_KEYS, algorithm_class, load_preset, timesteps_for
+from sb3_guider.commands.train import (
+    RESERVED_KEYS,
+    RUN_DEFAULTS,
+    RUN_KEYS,
+    algorithm_class,
+    build_model,
+    curriculum_vec_env,
+    load_preset,
+    timesteps_for,
+)
 from sb3_guider.evaluation.seeds import TUNING_HELDOUT_SEEDS, TUNING_SEEDS
 
 if TYPE_CHECKING:
@@ -776,8 +785,6 @@ def train_trial(ctx: TuneContext, params: dict[str, Any], folder: Path) -> Path:
     :param folder: The trial's folder (``model.zip``, ``curve.csv``).
     :return: The saved model.
     """
-    from guider_envs import paper_curriculum
-    from sb3_guider import MultiRobotReplayBuffer, MultiRobotVecEnv
     from sb3_guider.common.callbacks import LearningCurveCallback
     from sb3_guider.guidance import PGMGuidance
 
@@ -785,17 +792,8 @@ def train_trial(ctx: TuneContext, params: dict[str, Any], folder: Path) -> Path:
     guidance_keys = guidance_defaults()
     guidance = {k: v for k, v in params.items() if k in guidance_keys}
     hyper = {**preset.hyperparameters, **{k: v for k, v in params.items() if k not in guidance_keys}}
-    curriculum = paper_curriculum(currents=preset.env == "maritime", stage_steps=preset.stage_steps)
-    venv = MultiRobotVecEnv(preset.env, curriculum=curriculum, n_slots=preset.n_slots, seed=ctx.seed)
-    model = algorithm_class("iqn")(
-        "MultiRobotPolicy",
-        venv,
-        replay_buffer_class=MultiRobotReplayBuffer,
-        seed=ctx.seed,
-        device=ctx.device,
-        verbose=ctx.verbose,
-        **hyper,
-    )
+    venv = curriculum_vec_env(preset.env, preset.n_slots, preset.stage_steps, ctx.seed)
+    model = build_model("iqn", venv, hyper, ctx.seed, ctx.device, ctx.verbose)
     curve_every = max(preset.n_timesteps // preset.n_slots // 100, 1)  # about 100 rows per learning curve
     callbacks = [
         PGMGuidance(ctx.pgm, verbose=ctx.verbose, **guidance),
