@@ -101,6 +101,7 @@ def plot_learning_curves(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.8 * len(metrics), 3.6), squeeze=False)
     for ax, metric in zip(axes[0], metrics, strict=True):
@@ -113,6 +114,7 @@ def plot_learning_curves(
             if start > 0:
                 ax.axvline(start, color="grey", linestyle="--", linewidth=0.8)
         ax.set_xlabel("joint world steps")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
         ax.set_ylabel(CURVE_METRICS[metric])
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)

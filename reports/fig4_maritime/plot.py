@@ -1,0 +1,47 @@
+"""Figures and numbers of the reduced-budget Fig. 4 / Fig. 6 experiment (run ``run.sh`` first).
+
+    python reports/fig4_maritime/plot.py [RUNS]   # RUNS: the run.sh output folder (default results/fig4_maritime)
+
+Copies every run's ``curve.csv`` to ``reports/fig4_maritime/curves/<run>.csv`` (small, committed), then writes
+``fig4_training.png`` (IQN vs PGM-IQN at P_thres 90, mean ± SD over seeds), ``fig6_percentile.png`` (P_thres 80 / 85 /
+90 / 95 vs IQN, over the seeds each setting has) and ``summary.json`` (final values per group and seed).
+"""
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from guider_envs import paper_curriculum
+from sb3_guider.evaluation.curves import curves_summary, plot_learning_curves
+
+HERE = Path(__file__).parent
+STAGE_STEPS = 50_000
+
+if __name__ == "__main__":
+    runs = Path(sys.argv[1] if len(sys.argv) > 1 else "results/fig4_maritime")
+    curves = HERE / "curves"
+    curves.mkdir(exist_ok=True)
+    for run in sorted(runs.glob("*_s[0-9]*")):
+        if (run / "final_model.zip").is_file() and (run / "curve.csv").is_file():  # finished runs only
+            shutil.copyfile(run / "curve.csv", curves / f"{run.name}.csv")
+
+    def group(prefix: str) -> list[Path]:
+        """The copied curves of one setting, one per seed."""
+        return sorted(curves.glob(f"{prefix}_s[0-9]*.csv"))
+
+    stages = [stage.start_step for stage in paper_curriculum(stage_steps=STAGE_STEPS).stages]
+    fig4 = {"IQN": group("iqn"), "PGM-IQN (P_thres 90)": group("pgm_iqn_p90")}
+    title = "Maritime, 3 x 50 k joint world steps"
+    plot_learning_curves(fig4, HERE / "fig4_training.png", stage_starts=stages, title=title)
+    fig6 = {"IQN": group("iqn")} | {f"P_thres {p}": group(f"pgm_iqn_p{p}") for p in (80, 85, 90, 95)}
+    fig6 = {label: paths for label, paths in fig6.items() if paths}
+    plot_learning_curves(fig6, HERE / "fig6_percentile.png", metrics=("mean_reward", "successes"), stage_starts=stages)
+    summary = {
+        "fig4": curves_summary(fig4),
+        "fig6": curves_summary(fig6),
+        "runs": {label: [p.stem for p in paths] for label, paths in fig6.items()},
+    }
+    (HERE / "summary.json").write_text(json.dumps(summary, indent=2))
+    means = {label: {k: v["mean"] for k, v in e.items() if isinstance(v, dict)} for label, e in summary["fig6"].items()}
+    print(json.dumps(means, indent=2))
