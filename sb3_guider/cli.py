@@ -167,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``guider`` console script."""
     args = build_parser().parse_args(argv)
+    args.argv = ["guider", *(sys.argv[1:] if argv is None else argv)]  # what ran, for reports
     try:
         return int(args.func(args))
     except (ValueError, ScenarioError) as error:

@@ -11,19 +11,29 @@ NOTEBOOKS_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOKS_DIR.glob("*.ipynb"))
 #: Set for every notebook: the small sizes (each notebook reads them in its first code cell).
 COMMON_ENV = {"GUIDER_NOTEBOOK_SMALL": "1"}
-#: Extra environment per notebook file name (e.g. a checkpoint a notebook should load instead of training).
-NOTEBOOK_ENV: dict[str, dict[str, str]] = {}
+#: Extra environment per notebook file name (e.g. a checkpoint a notebook should load instead of training);
+#: ``{out}`` in a value stands for the test's ``GUIDER_NOTEBOOK_OUT`` folder.
+NOTEBOOK_ENV: dict[str, dict[str, str]] = {
+    # An empty results folder: the notebook runs its tiny `guider reproduce` preset there, then reads it back.
+    "reproduce.ipynb": {"GUIDER_REPRODUCE_RESULTS": "{out}/run", "GUIDER_REPRODUCE_RUN_IF_MISSING": "1"},
+}
 #: Files (or folders) a notebook must have written under its ``GUIDER_NOTEBOOK_OUT``.
 EXPECTED_OUTPUTS: dict[str, list[str]] = {
     "quickstart.ipynb": ["iqn_quickstart.zip", "fig5_metrics.png", "fig7_trajectories.png", "tb/IQN_1"],
+    "reproduce.ipynb": [
+        "run/report.json",
+        "run/maritime/train/pgm_iqn_s0/final_model.zip",
+        "maritime_table3_vs_paper.md",
+        "maritime_fig4_training.png",
+    ],
 }
 #: Seconds allowed per cell, per notebook (default below).
-CELL_TIMEOUT: dict[str, int] = {}
+CELL_TIMEOUT: dict[str, int] = {"reproduce.ipynb": 120}
 DEFAULT_CELL_TIMEOUT = 300
 
 
-def test_the_notebooks_folder_holds_the_quickstart():
-    assert NOTEBOOKS_DIR / "quickstart.ipynb" in NOTEBOOKS
+def test_the_notebooks_folder_holds_the_quickstart_and_the_reproduction():
+    assert NOTEBOOKS_DIR / "quickstart.ipynb" in NOTEBOOKS and NOTEBOOKS_DIR / "reproduce.ipynb" in NOTEBOOKS
     unknown = (set(NOTEBOOK_ENV) | set(CELL_TIMEOUT) | set(EXPECTED_OUTPUTS)) - {path.name for path in NOTEBOOKS}
     assert not unknown, f"settings for notebooks that do not exist: {sorted(unknown)}"
 
@@ -44,7 +54,9 @@ def test_notebook_is_committed_without_outputs(path):
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda path: path.name)
 def test_notebook_runs_at_small_size(path, tmp_path, monkeypatch):
     # The kernel is a child process: it inherits this environment (one thread, as the rest of the suite runs).
-    env = {**COMMON_ENV, "GUIDER_NOTEBOOK_OUT": str(tmp_path / "out"), **NOTEBOOK_ENV.get(path.name, {})}
+    out = str(tmp_path / "out")
+    extra = {name: value.replace("{out}", out) for name, value in NOTEBOOK_ENV.get(path.name, {}).items()}
+    env = {**COMMON_ENV, "GUIDER_NOTEBOOK_OUT": out, **extra}
     for name, value in env.items():
         monkeypatch.setenv(name, value)
     monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))

@@ -34,7 +34,6 @@ import os
 import platform
 import shlex
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -415,8 +414,18 @@ def reproduce_main(args: argparse.Namespace) -> int:
                 print(f"    guider {shlex.join(unit.argv)}")
         return 0
     out.mkdir(parents=True, exist_ok=True)
-    command = {"argv": ["guider", *sys.argv[1:]] if sys.argv[0].endswith("guider") else sys.argv, "preset": str(preset_path)}
-    (out / "command.json").write_text(json.dumps({**command, "preset_content": preset}, indent=2))
+    # every invocation is kept: a run made in pieces (--stages, --seeds) lists all the commands that made it
+    history = out / "command.json"
+    runs = json.loads(history.read_text()).get("runs", []) if history.is_file() else []
+    runs.append(
+        {
+            "argv": getattr(args, "argv", None) or ["guider", "reproduce"],
+            "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "preset": str(preset_path),
+            "preset_content": preset,
+        }
+    )
+    history.write_text(json.dumps({"runs": runs}, indent=2))
     start = time.perf_counter()
     outcomes = [(u.key, run_unit(u, log, i, len(selected))) for i, u in enumerate(selected, 1)]
     ran = sum(1 for _, what in outcomes if what == "ran")
@@ -474,18 +483,13 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
     from sb3_guider.evaluation.paper import paper_table3_markdown
 
     figures = out / "figures"
-    command = json.loads((out / "command.json").read_text()) if (out / "command.json").is_file() else {}
+    history = out / "command.json"
+    runs = json.loads(history.read_text()).get("runs", []) if history.is_file() else []
     report: dict[str, Any] = {"generated": datetime.now(timezone.utc).isoformat(timespec="seconds"), "versions": versions()}
-    report["command"] = command.get("argv")
-    lines = [
-        "# GUIDER reproduction report",
-        "",
-        f"Generated {report['generated']} by `{shlex.join(report['command'] or ['guider', 'reproduce'])}`"
-        f" (preset `{command.get('preset', '?')}`).",
-        "",
-        "Versions: " + ", ".join(f"{k} {v}" for k, v in report["versions"].items()),
-        "",
-    ]
+    report["commands"] = [run["argv"] for run in runs]
+    lines = ["# GUIDER reproduction report", "", f"Generated {report['generated']}. Made by:", ""]
+    lines += [f"- `{shlex.join(run['argv'])}` ({run['started']}, preset `{run['preset']}`)" for run in runs]
+    lines += ["", "Versions: " + ", ".join(f"{k} {v}" for k, v in report["versions"].items()), ""]
     for env in envs:
         root = out / env
         section: dict[str, Any] = {}
@@ -539,7 +543,12 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
         lines += ["### Table 3: this run", ""]
         table = root / "eval" / "table.md"
         if table.is_file():
-            lines += [table.read_text().rstrip(), ""]
+            lines += [
+                _all_conditions(table.read_text()),
+                "",
+                f"Per condition: [{_relative(table, out)}]({_relative(table, out)}).",
+                "",
+            ]
             for name, caption in (
                 ("fig5_metrics.png", "metrics vs robots (Fig. 5 style)"),
                 ("fig7_trajectories.png", "trajectories (Fig. 7 style)"),
@@ -558,6 +567,17 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
     (out / "report.md").write_text("\n".join(lines))
     (out / "report.json").write_text(json.dumps(report, indent=2, default=str))
     return report
+
+
+def _all_conditions(table: str) -> str:
+    """The caption and the "All conditions" table of an evaluation's ``table.md`` (per-condition tables left out)."""
+    caption = next((line for line in table.splitlines() if line and not line.startswith(("#", "|"))), "")
+    start = table.find("## All conditions")
+    if start < 0:
+        return table.rstrip()
+    body = table[start + len("## All conditions") :]
+    end = body.find("\n## ")
+    return "\n".join([caption, "", (body if end < 0 else body[:end]).strip()]).strip()
 
 
 def _curves_table(summary: dict[str, Any]) -> str:

@@ -114,7 +114,7 @@ def plot_learning_curves(
             if start > 0:
                 ax.axvline(start, color="grey", linestyle="--", linewidth=0.8)
         ax.set_xlabel("joint world steps")
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if abs(x) >= 1000 else f"{x:g}"))
         ax.set_ylabel(CURVE_METRICS[metric])
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)

@@ -1,5 +1,5 @@
 # guider reproduce --preset laptop: the paper's pipeline at a tenth of its training budget (3 x 50 k joint world
-# steps, ~4-5 min per training run on one core), 3 seeds, a full 10 x 10 evolution, 20 trials per condition of the
+# steps, ~4-5 min per IQN run on one core), 3 seeds, a full 10 x 10 evolution, 10 trials per condition of the
 # paper's protocols. About 2-3 hours of CPU for one environment. This is the run committed in reports/.
 name: laptop
 seeds: [0, 1, 2]
@@ -26,5 +26,5 @@ evolve:
   compare_trials: 20
 evaluate:
   protocol: {maritime: ../eval/maritime.yml, terrestrial: ../eval/terrestrial.yml}
-  trials: 20
+  trials: 10
   workers: 2
