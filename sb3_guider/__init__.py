@@ -2,7 +2,12 @@
 
 import guider_envs.registration  # noqa: F401  (registers the gymnasium ids)
 from sb3_guider.baselines import BaselineController, IAPFController, RVOController
-from sb3_guider.common.buffers import MultiRobotDictReplayBuffer, MultiRobotReplayBuffer
+from sb3_guider.common.buffers import (
+    MultiRobotDictReplayBuffer,
+    MultiRobotNStepDictReplayBuffer,
+    MultiRobotNStepReplayBuffer,
+    MultiRobotReplayBuffer,
+)
 from sb3_guider.common.risk import ConstantRisk, RiskAdapter
 from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk, FunctionRisk
 from sb3_guider.common.vec_env import MultiRobotVecEnv, make_multi_robot_vec_env
@@ -20,6 +25,8 @@ __all__ = [
     "FunctionRisk",
     "IAPFController",
     "MultiRobotDictReplayBuffer",
+    "MultiRobotNStepDictReplayBuffer",
+    "MultiRobotNStepReplayBuffer",
     "MultiRobotReplayBuffer",
     "MultiRobotVecEnv",
     "RVOController",

@@ -74,7 +74,8 @@ class IEQN(IQN):
         If ``None``, it will be automatically selected.
     :param replay_buffer_kwargs: Keyword arguments to pass to the replay buffer on creation.
     :param optimize_memory_usage: Enable a memory efficient variant of the replay buffer
-    :param n_steps: When n_step > 1, uses n-step return (with the NStepReplayBuffer)
+    :param n_steps: When n_step > 1, uses n-step return (with the NStepReplayBuffer; with ``MultiRobotReplayBuffer``,
+        its n-step version ``MultiRobotNStepReplayBuffer``)
     :param target_update_interval: update the target networks every ``target_update_interval`` transitions
     :param exploration_fraction: fraction of entire training period over which the exploration rate is reduced
     :param exploration_initial_eps: initial value of random action probability

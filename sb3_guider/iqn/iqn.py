@@ -24,6 +24,7 @@ from stable_baselines3.common.type_aliases import (
 )
 from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update, safe_mean
 
+from sb3_guider.common.buffers import is_multi_robot_n_step, multi_robot_n_step_buffer
 from sb3_guider.common.risk import RiskAdapter
 from sb3_guider.iqn.policies import (
     CnnPolicy,
@@ -77,7 +78,8 @@ class IQN(OffPolicyAlgorithm):
         If ``None``, it will be automatically selected.
     :param replay_buffer_kwargs: Keyword arguments to pass to the replay buffer on creation.
     :param optimize_memory_usage: Enable a memory efficient variant of the replay buffer
-    :param n_steps: When n_step > 1, uses n-step return (with the NStepReplayBuffer)
+    :param n_steps: When n_step > 1, uses n-step return (with the NStepReplayBuffer; with ``MultiRobotReplayBuffer``,
+        its n-step version ``MultiRobotNStepReplayBuffer``)
     :param target_update_interval: update the target network every ``target_update_interval`` transitions
     :param exploration_fraction: fraction of entire training period over which the exploration rate is reduced
     :param exploration_initial_eps: initial value of random action probability
@@ -223,7 +225,14 @@ class IQN(OffPolicyAlgorithm):
             self._setup_model()
 
     def _setup_model(self) -> None:
-        super()._setup_model()
+        # n-step returns with the multi-robot buffers: their n-step counterparts (SB3 only upgrades its default buffer)
+        self.replay_buffer_class, self.replay_buffer_kwargs = multi_robot_n_step_buffer(
+            self.replay_buffer_class, self.replay_buffer_kwargs, self.n_steps, self.gamma
+        )
+        with warnings.catch_warnings():
+            if is_multi_robot_n_step(self.replay_buffer_class):  # SB3 warns that n_steps is ignored; these buffers use it
+                warnings.filterwarnings("ignore", message=r"`n_steps=\d+` is ignored because a custom `replay_buffer_class`")
+            super()._setup_model()
         self._create_aliases()
         # Copy running stats, see https://github.com/DLR-RM/stable-baselines3/issues/996
         self.batch_norm_stats = get_parameters_by_name(self.quantile_net, ["running_"])
