@@ -279,7 +279,7 @@ class IEQN(IQN):
             loss.backward()
             # Clip gradient norm
             if self.max_grad_norm is not None:
-                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+                th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
 
         # Increase update counter

@@ -350,7 +350,7 @@ class IQN(OffPolicyAlgorithm):
             loss.backward()
             # Clip gradient norm
             if self.max_grad_norm is not None:
-                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+                th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
 
         # Increase update counter
@@ -487,8 +487,22 @@ class IQN(OffPolicyAlgorithm):
         self.policy_kwargs = {**self.policy_kwargs, "alpha": self.policy.alpha}
         super().save(path, exclude, include)
 
+    def _optimized_parameters(self) -> list[th.nn.Parameter]:
+        """The optimizer's parameters: the online network only (the target's have no gradient to clip), cached."""
+        optimizer = self.policy.optimizer
+        if getattr(self, "_clip_owner", None) is not optimizer:  # a new optimizer (load, a new policy): a new list
+            self._clip_params = [p for group in optimizer.param_groups for p in group["params"]]
+            self._clip_owner = optimizer
+        return self._clip_params
+
     def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["quantile_net", "quantile_net_target", "ep_collision_buffer"]  # noqa: RUF005
+        return super()._excluded_save_params() + [  # noqa: RUF005
+            "quantile_net",
+            "quantile_net_target",
+            "ep_collision_buffer",
+            "_clip_params",
+            "_clip_owner",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]
