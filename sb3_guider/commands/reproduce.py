@@ -423,6 +423,7 @@ def reproduce_main(args: argparse.Namespace) -> int:
             "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "preset": str(preset_path),
             "preset_content": preset,
+            "git_commit": versions().get("git_commit"),
         }
     )
     history.write_text(json.dumps({"runs": runs}, indent=2))
@@ -488,8 +489,10 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
     report: dict[str, Any] = {"generated": datetime.now(timezone.utc).isoformat(timespec="seconds"), "versions": versions()}
     report["commands"] = [run["argv"] for run in runs]
     lines = ["# GUIDER reproduction report", "", f"Generated {report['generated']}. Made by:", ""]
-    lines += [f"- `{shlex.join(run['argv'])}` ({run['started']}, preset `{run['preset']}`)" for run in runs]
-    lines += ["", "Versions: " + ", ".join(f"{k} {v}" for k, v in report["versions"].items()), ""]
+    for run in runs:
+        commit = f", commit {run['git_commit'][:10]}" if run.get("git_commit") else ""
+        lines.append(f"- `{shlex.join(run['argv'])}` ({run['started']}, preset `{run['preset']}`{commit})")
+    lines += ["", "Versions (at report time): " + ", ".join(f"{k} {v}" for k, v in report["versions"].items()), ""]
     for env in envs:
         root = out / env
         section: dict[str, Any] = {}

@@ -1,6 +1,7 @@
 # guider reproduce --preset laptop: the paper's pipeline at a tenth of its training budget (3 x 50 k joint world
-# steps, ~4-5 min per IQN run on one core), 3 seeds, a full 10 x 10 evolution, 10 trials per condition of the
-# paper's protocols. About 2-3 hours of CPU for one environment. This is the run committed in reports/.
+# steps, ~4-5 min per IQN run on one quiet core, IEQN ~3x that), 3 seeds, a full 10 x 10 evolution, 5 trials per
+# condition of the paper's protocols (noisy: 50 episodes per method and seed). About 2-3 hours of CPU for one
+# environment. The Maritime run is committed in reports/laptop/.
 name: laptop
 seeds: [0, 1, 2]
 distill:
@@ -26,5 +27,5 @@ evolve:
   compare_trials: 20
 evaluate:
   protocol: {maritime: ../eval/maritime.yml, terrestrial: ../eval/terrestrial.yml}
-  trials: 10
+  trials: 5
   workers: 2

@@ -1,0 +1,17 @@
+# Evolved by `guider evolve`: individual g1-5, fitness -0.7291666666666666, metrics {'tsr': 0.0, 'cr': 0.22916666666666666, 'act': 32.5, 'isr': 0.041666666666666664, 'time_ms': 0.24468594600727378}.
+"""Multistep forward prediction: the smallest predicted gap over the next seconds at constant velocities."""
+
+def risk_alpha(s) -> float:
+    worst = 1000.0
+    for t in (0.5, 1.0, 2.0):
+        px = s.vx * t
+        py = s.vy * t
+        for o in s.obstacles:
+            gap = math.hypot(o.x - px, o.y - py) - o.radius - s.robot_radius
+            worst = min(worst, gap)
+        for r in s.robots:
+            gap = math.hypot(r.x + r.vx * t - px, r.y + r.vy * t - py) - (math.hypot(r.x + r.vx * t - px, r.y + r.vy * t - py) - 2.0 * s.robot_radius) * s.robot_radius
+            worst = min(worst, gap)
+    if worst < 0.5:
+        return 0.0
+    return min(1.0, worst / 10.0)
