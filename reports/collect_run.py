@@ -8,6 +8,7 @@ Left out: training checkpoints and replay buffers, TensorBoard logs, snapshots a
     python reports/collect_run.py RUN_DIR reports/NAME [--models]
 """
 
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -19,7 +20,9 @@ if __name__ == "__main__":
     source, target = Path(sys.argv[1]), Path(sys.argv[2])
     models = "--models" in sys.argv[3:]
     copied = 0
-    for path in sorted(source.rglob("*")):  # rglob follows the run's symlinked folders
+    # os.walk with followlinks: a run may link training folders made elsewhere (pathlib's rglob does not follow them)
+    files = sorted(Path(root) / name for root, _, names in os.walk(source, followlinks=True) for name in names)
+    for path in files:
         relative = path.relative_to(source)
         if not path.is_file() or SKIPPED_DIRS & set(relative.parts) or any(".stale-" in p for p in relative.parts):
             continue

@@ -1,8 +1,9 @@
 """Figures and numbers of the reduced-budget Fig. 4 / Fig. 6 experiment (run ``run.sh`` first).
 
-    python reports/fig4_maritime/plot.py [RUNS]   # RUNS: the run.sh output folder (default results/fig4_maritime)
+    python reports/fig4_maritime/plot.py [RUNS [OUT]]   # RUNS: run.sh's folder; OUT: default this script's folder
+    python reports/fig4_maritime/plot.py results/fig4_terrestrial reports/fig4_terrestrial
 
-Copies every run's ``curve.csv`` to ``reports/fig4_maritime/curves/<run>.csv`` (small, committed), then writes
+Copies every finished run's ``curve.csv`` to ``OUT/curves/<run>.csv`` (small, committed), then writes
 ``fig4_training.png`` (IQN vs PGM-IQN at P_thres 90, mean ± SD over seeds), ``fig6_percentile.png`` (P_thres 80 / 85 /
 90 / 95 vs IQN, over the seeds each setting has) and ``summary.json`` (final values per group and seed).
 """
@@ -15,11 +16,12 @@ from pathlib import Path
 from guider_envs import paper_curriculum
 from sb3_guider.evaluation.curves import curves_summary, plot_learning_curves
 
-HERE = Path(__file__).parent
 STAGE_STEPS = 50_000
 
 if __name__ == "__main__":
     runs = Path(sys.argv[1] if len(sys.argv) > 1 else "results/fig4_maritime")
+    HERE = Path(sys.argv[2]) if len(sys.argv) > 2 else Path(__file__).parent
+    world = "Terrestrial" if "terrestrial" in HERE.name else "Maritime"
     curves = HERE / "curves"
     curves.mkdir(exist_ok=True)
     for run in sorted(runs.glob("*_s[0-9]*")):
@@ -32,7 +34,7 @@ if __name__ == "__main__":
 
     stages = [stage.start_step for stage in paper_curriculum(stage_steps=STAGE_STEPS).stages]
     fig4 = {"IQN": group("iqn"), "PGM-IQN (P_thres 90)": group("pgm_iqn_p90")}
-    title = "Maritime, 3 x 50 k joint world steps"
+    title = f"{world}, 3 x 50 k joint world steps"
     plot_learning_curves(fig4, HERE / "fig4_training.png", stage_starts=stages, title=title)
     fig6 = {"IQN": group("iqn")} | {f"P_thres {p}": group(f"pgm_iqn_p{p}") for p in (80, 85, 90, 95)}
     fig6 = {label: paths for label, paths in fig6.items() if paths}

@@ -380,6 +380,19 @@ def run_train(args: argparse.Namespace) -> dict[str, Any]:
     _check_run_file(out, config)
 
     n_slots, total = config["n_slots"], config["n_timesteps"]
+    final, final_clock = out / "final_model.zip", out / "final_model_clock.json"
+    if final.is_file() and final_clock.is_file() and json.loads(final_clock.read_text())["num_timesteps"] >= total:
+        # a finished run: resuming from its newest checkpoint would retrain the steps after it and replace the model
+        clock = json.loads(final_clock.read_text())
+        print(f"[train] {out} already finished at {clock['num_timesteps']:,} >= {total:,} timesteps; nothing to do")
+        return {
+            "out": str(out),
+            "final_model": str(final),
+            "num_timesteps": int(clock["num_timesteps"]),
+            "joint_steps": int(clock["joint_steps"]),
+            "resumed_from": None,
+            "finished_before": True,
+        }
     venv = curriculum_vec_env(args.env, n_slots, config["stage_steps"], args.seed)
     curriculum = venv.curriculum
     checkpoints = out / "checkpoints"
@@ -413,9 +426,8 @@ def run_train(args: argparse.Namespace) -> dict[str, Any]:
         )
     else:
         print(f"[train] already at {model.num_timesteps:,} >= {total:,} timesteps; nothing to learn")
-    final = out / "final_model.zip"
     model.save(final)
-    write_clock(out / "final_model_clock.json", model.num_timesteps, venv)
+    write_clock(final_clock, model.num_timesteps, venv)
     return {
         "out": str(out),
         "final_model": str(final),

@@ -79,6 +79,12 @@ def test_train_writes_checkpoints_and_resumes_from_the_newest(tmp_path, preset, 
         assert all(a[key] <= b[key] for a, b in itertools.pairwise(curve))
     assert curve[-1]["episodes"] > 0 and curve[-1]["stage"] == 2
 
+    # the same command again: the run is finished, nothing is retrained from its newest checkpoint
+    model_bytes, curve_text = (out / "final_model.zip").read_bytes(), (out / "curve.csv").read_text()
+    code, again = _train(out, preset, capsys, "--timesteps", "840")
+    assert code == 0 and again["finished_before"] and again["num_timesteps"] == 840
+    assert (out / "final_model.zip").read_bytes() == model_bytes and (out / "curve.csv").read_text() == curve_text
+
     code, err = _train(out, preset, capsys, "--timesteps", "900", "--seed", "1")  # a different run in the same folder
     assert code == 2 and "different seed" in err
 
