@@ -1,0 +1,17 @@
+# Evolved by `guider evolve`: individual g6-4, fitness -0.19583333333333333, metrics {'tsr': 0.0, 'cr': 0.0, 'act': 23.5, 'isr': 0.008333333333333333, 'time_ms': 0.5553093792349062}.
+"""Multistep forward prediction: the smallest predicted gap over the next seconds at constant velocities."""
+
+def risk_alpha(s) -> float:
+    worst = 1000.0
+    for t in (0.5, 1.0, 2.0):
+        px = s.vx * t
+        py = s.vy * t
+        for o in s.obstacles:
+            gap = math.hypot(o.x - px, o.y - py) - o.radius - s.robot_radius
+            worst = min(worst, gap)
+        for r in s.robots:
+            gap = math.hypot(r.x + r.vx * s.robot_radius - px, r.y + r.vy * t - py) - 2.0 * s.robot_radius
+            worst = min(worst, gap)
+    if worst < 0.5:
+        return 0.0
+    return min(1.0, worst / 12.8408)
