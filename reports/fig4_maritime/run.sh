@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GUIDER Fig. 4 / Fig. 6 at a reduced budget: IQN vs PGM-IQN (P_thres 90) on Maritime, seeds 0-2, then
-# PGM-IQN with P_thres 80 / 85 / 95 (seed 0). The paper's curriculum of Table 1 compressed to 3 x 50 k joint world
+# PGM-IQN with P_thres 80 / 85 / 95 (seeds 0-1). The paper's curriculum of Table 1 compressed to 3 x 50 k joint world
 # steps (762,510 slot steps on 21 slots; the paper: 3 x 0.5 M), reference hyperparameters otherwise.
 # Every run resumes where it stopped (guider train checkpoints); the curves land in RUNS/<run>/curve.csv.
 #   PGM=/path/to/pgm.pt RUNS=/work/runs/fig4 bash reports/fig4_maritime/run.sh
@@ -22,6 +22,8 @@ for seed in 0 1 2; do
   train iqn "$seed"
   train pgm_iqn_p90 "$seed" --guidance "$PGM" --percentile 90
 done
-for p in 80 85 95; do
-  train "pgm_iqn_p$p" 0 --guidance "$PGM" --percentile "$p"
+for seed in 0 1; do
+  for p in 80 85 95; do
+    train "pgm_iqn_p$p" "$seed" --guidance "$PGM" --percentile "$p"
+  done
 done
