@@ -323,21 +323,22 @@ def _comparison_action(
 # ---------------------------------------------------------------------- running
 
 
-def _status(unit: Unit, log: StageLog) -> str:
+def _status(unit: Unit, log: StageLog) -> tuple[str, str | None]:
+    """``(status, digest)`` of a unit; the digest (which reads every input file) is ``None`` when it cannot be taken."""
     if unit.always:
-        return "run (always)"
+        return "run (always)", unit.digest()
     missing = unit.missing_inputs()
     if missing:
-        return f"waits for {missing[0]}"
+        return f"waits for {missing[0]}", None
     digest = unit.digest()
     if log.finished(unit.key, digest) and all(p.exists() for p in unit.outputs):
-        return "done"
+        return "done", digest
     previous = log.entries.get(unit.key, {}).get("hash")
     if previous == digest:
-        return "resume"
+        return "resume", digest
     if previous is not None:
-        return "rerun (configuration changed)"
-    return "run"
+        return "rerun (configuration changed)", digest
+    return "run", digest
 
 
 def _move_aside(folder: Path) -> Path:
@@ -356,14 +357,13 @@ def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
     """
     from sb3_guider.cli import build_parser
 
-    status = _status(unit, log)
+    status, digest = _status(unit, log)
     prefix = f"[reproduce {index}/{total}] {unit.key}"
     if status == "done":
         print(f"{prefix}: done, skipped", flush=True)
         return "skipped"
-    if status.startswith("waits"):
+    if digest is None:
         raise ValueError(f"{unit.key} {status}: run the stages before it first (see --dry-run)")
-    digest = unit.digest()
     previous = log.entries.get(unit.key, {}).get("hash")
     if previous is not None and previous != digest and unit.folder is not None and unit.folder.exists():
         print(f"{prefix}: configuration changed, old results moved to {_move_aside(unit.folder)}", flush=True)
@@ -409,7 +409,7 @@ def reproduce_main(args: argparse.Namespace) -> int:
     if args.dry_run:
         print(f"plan: preset {preset_path} -> {out} ({len(selected)} of {len(units)} units)")
         for unit in selected:
-            print(f"- {unit.key}: {_status(unit, log)}")
+            print(f"- {unit.key}: {_status(unit, log)[0]}")
             if unit.argv is not None:
                 print(f"    guider {shlex.join(unit.argv)}")
         return 0

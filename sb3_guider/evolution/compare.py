@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from guider_envs.observation import ObstacleView, RobotView, Situation
+from sb3_guider.common.risk_adapters import FunctionRisk
 from sb3_guider.evolution.fitness import DeploymentFitness
 from sb3_guider.evolution.validation import load_validated
 
@@ -46,19 +47,17 @@ def table2_situations() -> dict[str, Situation]:
     }
 
 
-def situation_alphas(source: str) -> dict[str, float]:
+def situation_alphas(program: FunctionRisk) -> dict[str, float]:
     """
     The program's α in each of :func:`table2_situations`.
 
-    :param source: A ``risk_alpha`` program (it must pass validation).
+    :param program: A validated ``risk_alpha`` program (:func:`~sb3_guider.evolution.load_validated`).
     """
-    program = load_validated(source)
     return {name: round(float(program.fn(s)), 4) for name, s in table2_situations().items()}
 
 
-def per_call_microseconds(source: str, calls: int = 2000) -> float:
-    """Mean wall time of one call of the validated program over the Table-2 situations, in microseconds."""
-    program = load_validated(source)
+def per_call_microseconds(program: FunctionRisk, calls: int = 2000) -> float:
+    """Mean wall time of one call of a validated program over the Table-2 situations, in microseconds."""
     situations = list(table2_situations().values())
     start = time.perf_counter()
     for i in range(calls):
@@ -88,11 +87,12 @@ def compare_risk_functions(
         name: {"fitness": round(r.fitness, 4), **{k: round(v, 4) for k, v in r.metrics.items()}}
         for name, r in zip(candidates, scores, strict=True)
     }
+    program = load_validated(evolved)  # one sandbox validation serves both summaries
     return {
         "fitness_same_scenarios": table,
-        "evolved_alpha_in_situations": situation_alphas(evolved),
-        "ada_alpha_in_situations": situation_alphas(ADA_PROGRAM),
-        "evolved_per_call_us": round(per_call_microseconds(evolved), 2),
+        "evolved_alpha_in_situations": situation_alphas(program),
+        "ada_alpha_in_situations": situation_alphas(load_validated(ADA_PROGRAM)),
+        "evolved_per_call_us": round(per_call_microseconds(program), 2),
         **fitness.describe(),
     }
 
