@@ -84,7 +84,8 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--eval-every",
         type=int,
         default=0,
-        help="slot steps between evaluations on validation scenarios (TensorBoard eval/*, DIR/best/); 0: none",
+        help="slot steps between evaluations on validation scenarios "
+        "(TensorBoard eval/*, DIR/evaluations.csv, DIR/best/); 0: none",
     )
     parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
     parser.add_argument("--log-interval", type=int, default=200, help="robot episodes between log dumps (SB3's log_interval)")
@@ -462,6 +463,7 @@ def _callbacks(args: argparse.Namespace, config: dict[str, Any], venv: Any, chec
             GuiderEvalCallback(
                 eval_freq=max(args.eval_every // config["n_slots"], 1),  # slot steps -> VecEnv steps
                 n_eval_episodes=args.eval_episodes,
+                log_path=Path(args.out) / "evaluations.csv",
                 best_model_save_path=Path(args.out) / "best",
                 verbose=args.verbose,
             )

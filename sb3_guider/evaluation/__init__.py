@@ -6,7 +6,7 @@ files, the Markdown tables (paper Table 3 format) and the figures. ``guider eval
 :class:`GuiderEvalCallback` logs the same metrics on validation scenarios during training.
 """
 
-from sb3_guider.evaluation.callback import GuiderEvalCallback
+from sb3_guider.evaluation.callback import EVAL_COLUMNS, GuiderEvalCallback, read_evaluations
 from sb3_guider.evaluation.methods import MethodSpec, Predictor, as_spec, method_factory, register_method, registered_methods
 from sb3_guider.evaluation.metrics import METRICS, EpisodeRecord, Summary, condition_metrics, summarise
 from sb3_guider.evaluation.protocol import Condition, Protocol, load_protocol, protocol_from_dict
@@ -31,6 +31,7 @@ from sb3_guider.evaluation.runner import (
 )
 
 __all__ = [
+    "EVAL_COLUMNS",
     "METRICS",
     "RESULTS_FILE",
     "Condition",
@@ -53,6 +54,7 @@ __all__ = [
     "plot_metrics_vs_robots",
     "plot_trajectories",
     "protocol_from_dict",
+    "read_evaluations",
     "read_results",
     "register_method",
     "registered_methods",

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import csv
 import dataclasses
 import json
 import math
@@ -70,6 +71,21 @@ LOGGED_METRICS: dict[str, str] = {
 FIGURE_KEY = "eval/trajectory"
 BEST_MODEL = "best_model.zip"
 BEST_INFO = "best_model.json"
+#: Columns of the evaluation CSV (``log_path``), in order: one row per evaluation.
+EVAL_COLUMNS = (
+    "num_timesteps",  # SB3 timesteps (slot steps)
+    "joint_steps",  # joint world steps of the training VecEnv (the curriculum clock, Fig. 4's x axis)
+    "stage",  # curriculum stage index (0 without a curriculum)
+    "robots",
+    "episodes",
+    "mean_return",  # mean over episodes of the robots' mean episode reward (Fig. 4's "mean evaluation reward")
+    "tsr",
+    "isr",
+    "cr",
+    "act",  # empty when no robot arrived
+    "timeout",
+    "fitness",
+)
 #: Outputs that cannot show a figure (SB3 raises on them otherwise).
 _FIGURE_EXCLUDE = ("stdout", "log", "json", "csv")
 
@@ -117,6 +133,8 @@ class GuiderEvalCallback(BaseCallback):
         VecEnv's physics and rewards. Needed when the training env is not a ``MultiRobotVecEnv`` (then ``scenario``
         is needed too).
     :param render: Log a figure of the first episode's trajectories (``eval/trajectory``, TensorBoard only).
+    :param log_path: CSV file that gets one row per evaluation (:data:`EVAL_COLUMNS`); ``None``: no file. On a resumed
+        run, rows after the model's ``num_timesteps`` (written after the checkpoint resumed from) are dropped.
     :param best_model_save_path: Folder for ``best_model.zip`` (the model of highest Eq.-5 fitness so far) and
         ``best_model.json`` (its metrics); ``None``: do not save. The best is kept per scenario kind: when the
         curriculum moves on, the next evaluation starts a new best (fitness is not comparable across kinds). A
@@ -132,6 +150,7 @@ class GuiderEvalCallback(BaseCallback):
         max_steps: int = 360,
         world: str | None = None,
         render: bool = True,
+        log_path: str | os.PathLike[str] | None = None,
         best_model_save_path: str | os.PathLike[str] | None = None,
         verbose: int = 0,
     ) -> None:
@@ -148,6 +167,7 @@ class GuiderEvalCallback(BaseCallback):
         self.scenario = scenario
         self.world = world
         self.render = bool(render)
+        self.log_path = None if log_path is None else Path(log_path)
         self.best_model_save_path = None if best_model_save_path is None else Path(best_model_save_path)
         self.best_fitness = -math.inf
         self._best_scenario: str | None = None  # repr of the scenario kind the best belongs to
@@ -177,6 +197,8 @@ class GuiderEvalCallback(BaseCallback):
         if getattr(self.model.action_space, "n", None) != N_ACTIONS:
             raise ValueError(f"the model must have {N_ACTIONS} discrete actions, got {self.model.action_space}")
         self._check_scenario(self.current_scenario())
+        if self.log_path is not None:
+            self._start_log(self.log_path)
         if self.best_model_save_path is not None:
             self.best_model_save_path.mkdir(parents=True, exist_ok=True)
             self._restore_best()
@@ -191,6 +213,26 @@ class GuiderEvalCallback(BaseCallback):
             generate_scenario(scenario, self._physics, seed)
         except ScenarioError as error:
             raise ValueError(f"the evaluation scenario cannot be built (seed {seed}): {error}") from error
+
+    def _start_log(self, path: Path) -> None:
+        """(Re)write the CSV header, keeping the rows of a resumed run up to the model's ``num_timesteps``."""
+        rows = read_evaluations(path) if path.is_file() and self.model.num_timesteps > 0 else []
+        kept = [row for row in rows if row["num_timesteps"] <= self.model.num_timesteps]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", newline="") as file:
+            writer = csv.writer(file)
+            writer.writerow(EVAL_COLUMNS)
+            writer.writerows([_csv_value(row[column]) for column in EVAL_COLUMNS] for row in kept)
+
+    def _append_log(self, scenario: ScenarioConfig, metrics: dict[str, float]) -> None:
+        assert self.log_path is not None
+        venv = self._venv
+        joint = int(venv.joint_steps) if venv is not None else self.num_timesteps
+        stage = venv.curriculum.stage_index(joint) if venv is not None and venv.curriculum is not None else 0
+        values = {"num_timesteps": self.num_timesteps, "joint_steps": joint, "stage": stage, "robots": scenario.n_robots}
+        values.update({column: metrics[column] for column in EVAL_COLUMNS[4:]})
+        with self.log_path.open("a", newline="") as file:
+            csv.writer(file).writerow([_csv_value(values[column]) for column in EVAL_COLUMNS])
 
     def _restore_best(self) -> None:
         assert self.best_model_save_path is not None
@@ -291,6 +333,8 @@ class GuiderEvalCallback(BaseCallback):
         self.logger.record("eval/mean_return", metrics["mean_return"])
         self.logger.record("eval/fitness", metrics["fitness"])
         self.logger.record("eval/robots", scenario.n_robots)
+        if self.log_path is not None:
+            self._append_log(scenario, metrics)
         if repr(scenario) != self._best_scenario:
             self.best_fitness, self._best_scenario = -math.inf, repr(scenario)  # a new kind of scenario: a new best
         if metrics["fitness"] > self.best_fitness:
@@ -346,3 +390,26 @@ class GuiderEvalCallback(BaseCallback):
         (self.best_model_save_path / BEST_INFO).write_text(json.dumps(info, indent=2))
         if self.verbose >= 1:
             print(f"New best model (F={metrics['fitness']:.3f}) saved to {self.best_model_save_path / BEST_MODEL}")
+
+
+def _csv_value(value: Any) -> str:
+    if isinstance(value, (float, np.floating)):
+        return "" if not math.isfinite(value) else f"{float(value):.6g}"
+    return str(int(value))
+
+
+def read_evaluations(path: str | os.PathLike[str]) -> list[dict[str, float]]:
+    """
+    Read an evaluation CSV written by :class:`GuiderEvalCallback` (``log_path``).
+
+    :param path: The file.
+    :return: One dict per evaluation (an empty ``act`` reads as NaN).
+    :raises ValueError: When the header is not the expected one.
+    """
+    with Path(path).open(newline="") as file:
+        reader = csv.reader(file)
+        header = next(reader, None)
+        if header is None or tuple(header) != EVAL_COLUMNS:
+            raise ValueError(f"{path}: not an evaluation file (header {header!r}, expected {list(EVAL_COLUMNS)})")
+        rows = [dict(zip(EVAL_COLUMNS, row, strict=True)) for row in reader]
+    return [{key: float(value) if value else float("nan") for key, value in row.items()} for row in rows]

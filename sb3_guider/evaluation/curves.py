@@ -1,4 +1,10 @@
-"""Learning curves of training runs (``guider train``'s ``curve.csv``): mean and spread over seeds, GUIDER Fig. 4/6."""
+"""
+Learning curves of training runs: mean and spread over seeds, GUIDER Fig. 4/6.
+
+Two sources per run: ``guider train``'s ``curve.csv`` (the training robot episodes, :data:`CURVE_METRICS`) and, with
+``--eval-every``, its ``evaluations.csv`` (deterministic evaluations on fixed validation scenarios,
+:data:`EVAL_METRICS`, written by :class:`~sb3_guider.evaluation.GuiderEvalCallback`).
+"""
 
 from __future__ import annotations
 
@@ -18,6 +24,29 @@ CURVE_METRICS = {
     "collision_rate": "collision rate (robot episodes)",
     "successes": "cumulative successes",
 }
+#: Evaluation metrics (``evaluations.csv``): name -> (column, axis label).
+EVAL_METRICS = {
+    "eval_mean_return": ("mean_return", "mean evaluation reward (robot)"),
+    "eval_tsr": ("tsr", "evaluation TSR"),
+    "eval_isr": ("isr", "evaluation ISR"),
+    "eval_cr": ("cr", "evaluation collision rate"),
+}
+
+
+def _read_series(path: str | os.PathLike[str], metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """Joint steps and values of one metric of one run (``curve.csv`` or, for eval metrics, ``evaluations.csv``)."""
+    from sb3_guider.evaluation.callback import read_evaluations  # the callback imports the harness, heavier
+
+    if metric in EVAL_METRICS:
+        rows, column = read_evaluations(path), EVAL_METRICS[metric][0]
+    elif metric in CURVE_METRICS:
+        rows, column = read_curve(path), metric
+    else:
+        raise ValueError(f"unknown curve metric {metric!r}; choose from {sorted(CURVE_METRICS) + sorted(EVAL_METRICS)}")
+    if len(rows) < 2:
+        raise ValueError(f"{path}: fewer than two rows, nothing to plot")
+    # (rows,) each; NaN where no episode finished in the window
+    return np.array([r["joint_steps"] for r in rows]), np.array([r[column] for r in rows])
 
 
 def curve_statistics(
@@ -29,23 +58,17 @@ def curve_statistics(
     Each run is first smoothed with a trailing moving average of ``smooth`` rows (windowed rates are noisy), then
     interpolated linearly onto ``n_points`` joint world steps up to the shortest run's last step.
 
-    :param paths: ``curve.csv`` files, one per seed.
-    :param metric: A key of :data:`CURVE_METRICS`.
+    :param paths: ``curve.csv`` files (``evaluations.csv`` for a key of :data:`EVAL_METRICS`), one per seed.
+    :param metric: A key of :data:`CURVE_METRICS` or :data:`EVAL_METRICS`.
     :param n_points: Grid size.
     :param smooth: Moving-average window in rows (1: none; not applied to the cumulative ``successes``).
     :return: ``{"joint_steps": (n_points,), "mean": (n_points,), "std": (n_points,), "n_runs": ()}``.
     """
-    if metric not in CURVE_METRICS:
-        raise ValueError(f"unknown curve metric {metric!r}; choose from {sorted(CURVE_METRICS)}")
     if not paths:
         raise ValueError("no curve files given")
     runs = []
     for path in paths:
-        rows = read_curve(path)
-        if len(rows) < 2:
-            raise ValueError(f"{path}: fewer than two rows, nothing to plot")
-        x = np.array([r["joint_steps"] for r in rows])  # (rows,)
-        y = np.array([r[metric] for r in rows])  # (rows,), NaN where no episode finished in the window
+        x, y = _read_series(path, metric)
         y = _nan_fill(y)
         if smooth > 1 and metric != "successes":
             kernel = np.ones(smooth)
@@ -73,9 +96,9 @@ def final_values(paths: Sequence[str | os.PathLike[str]], metric: str, last_rows
     """Per run: the mean of ``metric`` over its last ``last_rows`` rows (the last row for cumulative ``successes``)."""
     out = []
     for path in paths:
-        rows = read_curve(path)
-        tail = rows[-1:] if metric == "successes" else rows[-last_rows:]
-        values = [r[metric] for r in tail if np.isfinite(r[metric])]
+        _, y = _read_series(path, metric)
+        tail = y[-1:] if metric == "successes" else y[-last_rows:]
+        values = [value for value in tail if np.isfinite(value)]
         out.append(float(np.mean(values)) if values else float("nan"))
     return out
 
@@ -86,6 +109,7 @@ def plot_learning_curves(
     metrics: Sequence[str] = ("mean_reward", "successes", "collision_rate"),
     stage_starts: Sequence[int] = (),
     title: str | None = None,
+    eval_groups: Mapping[str, Sequence[str | os.PathLike[str]]] | None = None,
 ) -> Path:
     """
     GUIDER Fig. 4 / Fig. 6 style figure: one panel per metric, one line per group (mean over its seeds) with a
@@ -93,9 +117,10 @@ def plot_learning_curves(
 
     :param groups: Label -> ``curve.csv`` files (one per seed), e.g. ``{"IQN": [...], "PGM-IQN": [...]}``.
     :param path: Output image.
-    :param metrics: Keys of :data:`CURVE_METRICS`.
+    :param metrics: Keys of :data:`CURVE_METRICS` and :data:`EVAL_METRICS`.
     :param stage_starts: Joint world steps where a curriculum stage begins (the first, 0, is not drawn).
     :param title: Figure title.
+    :param eval_groups: Label -> ``evaluations.csv`` files, for the :data:`EVAL_METRICS` panels.
     """
     import matplotlib
 
@@ -105,7 +130,12 @@ def plot_learning_curves(
 
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.8 * len(metrics), 3.6), squeeze=False)
     for ax, metric in zip(axes[0], metrics, strict=True):
-        for label, paths in groups.items():
+        sources = groups
+        if metric in EVAL_METRICS:
+            if not eval_groups:
+                raise ValueError(f"metric {metric!r} needs eval_groups (evaluations.csv files)")
+            sources = eval_groups
+        for label, paths in sources.items():
             stats = curve_statistics(paths, metric)
             (line,) = ax.plot(stats["joint_steps"], stats["mean"], label=f"{label} (n={int(stats['n_runs'])})")
             low, high = stats["mean"] - stats["std"], stats["mean"] + stats["std"]
@@ -115,7 +145,7 @@ def plot_learning_curves(
                 ax.axvline(start, color="grey", linestyle="--", linewidth=0.8)
         ax.set_xlabel("joint world steps")
         ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if abs(x) >= 1000 else f"{x:g}"))
-        ax.set_ylabel(CURVE_METRICS[metric])
+        ax.set_ylabel(EVAL_METRICS[metric][1] if metric in EVAL_METRICS else CURVE_METRICS[metric])
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     if title:
@@ -128,13 +158,22 @@ def plot_learning_curves(
     return out
 
 
-def curves_summary(groups: Mapping[str, Sequence[str | os.PathLike[str]]]) -> dict[str, Any]:
-    """Per group: final mean reward, success and collision rate, cumulative successes (mean, SD and per seed)."""
+def curves_summary(
+    groups: Mapping[str, Sequence[str | os.PathLike[str]]],
+    eval_groups: Mapping[str, Sequence[str | os.PathLike[str]]] | None = None,
+) -> dict[str, Any]:
+    """
+    Per group: final mean reward, success and collision rate, cumulative successes (mean, SD and per seed) and, for
+    the groups in ``eval_groups``, the final evaluation metrics (mean of the last 10 evaluations of each run).
+    """
     summary: dict[str, Any] = {}
     for label, paths in groups.items():
         entry = {}
-        for metric in ("mean_reward", "success_rate", "collision_rate", "successes"):
-            values = final_values(paths, metric)
+        sources = [(metric, paths) for metric in ("mean_reward", "success_rate", "collision_rate", "successes")]
+        if eval_groups and eval_groups.get(label):
+            sources += [(metric, eval_groups[label]) for metric in EVAL_METRICS]
+        for metric, files in sources:
+            values = final_values(files, metric)
             entry[metric] = {"mean": float(np.nanmean(values)), "std": float(np.nanstd(values)), "runs": values}
         summary[label] = {"n_runs": len(paths), **entry}
     return summary

@@ -18,7 +18,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from guider_envs import ScenarioConfig, paper_curriculum
 from sb3_guider import IEQN, IQN, ARTRisk, MultiRobotReplayBuffer, MultiRobotVecEnv
-from sb3_guider.evaluation import GuiderEvalCallback
+from sb3_guider.evaluation import EVAL_COLUMNS, GuiderEvalCallback, read_evaluations
 from sb3_guider.evaluation.callback import BEST_INFO, BEST_MODEL, FIGURE_KEY, LOGGED_METRICS
 from sb3_guider.evaluation.seeds import VALIDATION_BLOCK
 from sb3_guider.guidance import PGMConfig, PolicyGuidanceModel
@@ -188,6 +188,39 @@ def test_a_resumed_run_keeps_its_best_model(tmp_path):
     fresh = GuiderEvalCallback(eval_freq=1, n_eval_episodes=1, max_steps=20, render=False, best_model_save_path=tmp_path)
     make_iqn(venv).learn(6, callback=fresh)  # a new run in the same folder starts over
     assert fresh.best_fitness < 5.0 and (tmp_path / BEST_MODEL).exists()
+
+
+def test_the_evaluation_csv_has_one_row_per_evaluation_and_a_resumed_run_drops_the_rows_after_its_checkpoint(tmp_path):
+    venv = make_venv()
+    model = make_iqn(venv)
+    log = tmp_path / "evaluations.csv"
+    callback = GuiderEvalCallback(eval_freq=2, n_eval_episodes=2, max_steps=20, render=False, log_path=log)
+    model.learn(6 * venv.num_envs, callback=callback)
+    rows = read_evaluations(log)
+    assert [row["num_timesteps"] for row in rows] == [2 * venv.num_envs, 4 * venv.num_envs, 6 * venv.num_envs]
+    last = callback.last_metrics
+    assert rows[-1]["mean_return"] == pytest.approx(last["mean_return"], rel=1e-5)
+    assert rows[-1]["tsr"] == pytest.approx(last["tsr"]) and rows[-1]["cr"] == pytest.approx(last["cr"])
+    assert rows[-1]["robots"] == SCENARIO.n_robots and rows[-1]["episodes"] == 2
+    assert rows[-1]["joint_steps"] == venv.joint_steps
+
+    # A run resumed from the checkpoint at 4 VecEnv steps: the row written after it (6) goes, the others stay
+    resumed = make_iqn(make_venv())
+    resumed.num_timesteps = 4 * venv.num_envs
+    again = GuiderEvalCallback(eval_freq=2, n_eval_episodes=2, max_steps=20, render=False, log_path=log)
+    resumed.learn(2 * venv.num_envs, callback=again, reset_num_timesteps=False)
+    assert [row["num_timesteps"] for row in read_evaluations(log)] == [2 * venv.num_envs, 4 * venv.num_envs, 6 * venv.num_envs]
+    # A fresh run in the same place starts a new file
+    make_iqn(make_venv()).learn(
+        2 * venv.num_envs,
+        callback=GuiderEvalCallback(eval_freq=2, n_eval_episodes=1, max_steps=20, render=False, log_path=log),
+    )
+    assert [row["num_timesteps"] for row in read_evaluations(log)] == [2 * venv.num_envs]
+
+    log.write_text("a,b\n1,2\n")
+    with pytest.raises(ValueError, match="not an evaluation file"):
+        read_evaluations(log)
+    assert EVAL_COLUMNS[0] == "num_timesteps"
 
 
 @pytest.mark.parametrize(
