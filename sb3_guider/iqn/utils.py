@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch as th
+import torch.nn.functional as F
 
 
 def quantile_huber_loss(
@@ -42,11 +43,15 @@ def quantile_huber_loss(
         raise ValueError(
             f"batch sizes differ: {current_quantiles.shape[0]} predictions vs {target_quantiles.shape[0]} targets"
         )
-    pairwise_delta = target_quantiles.unsqueeze(-2) - current_quantiles.unsqueeze(-1)  # (batch_size, n_tau, n_target_tau)
-    abs_delta = pairwise_delta.abs()
-    huber = th.where(abs_delta > kappa, kappa * (abs_delta - 0.5 * kappa), 0.5 * pairwise_delta**2)
-    weight = (taus.unsqueeze(-1) - (pairwise_delta.detach() < 0).to(taus.dtype)).abs()  # (batch_size, n_tau, n_target_tau)
-    per_sample = (weight * huber / kappa).mean(dim=-1).sum(dim=-1)  # (batch_size,)
+    n_target_tau = target_quantiles.shape[-1]
+    # Fewer, fused kernels than spelling out δ, |δ| and H_κ (a third of the loss's cost in a gradient step), same values
+    current = current_quantiles.unsqueeze(-1).expand(-1, -1, n_target_tau)  # (batch_size, n_tau, n_target_tau)
+    target = target_quantiles.unsqueeze(-2).expand_as(current)  # (batch_size, n_tau, n_target_tau)
+    huber = F.huber_loss(current, target, reduction="none", delta=kappa)  # H_κ(δ_ij)
+    with th.no_grad():
+        tau = taus.unsqueeze(-1)  # (batch_size, n_tau, 1)
+        weight = th.where(target < current, 1.0 - tau, tau)  # |τ_i − 1{δ_ij < 0}|, (batch_size, n_tau, n_target_tau)
+    per_sample = (weight * huber).sum(dim=(1, 2)) / (kappa * n_target_tau)  # (batch_size,)
     if reduction == "none":
         return per_sample
     return per_sample.mean()
