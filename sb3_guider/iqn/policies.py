@@ -181,6 +181,11 @@ class ImplicitQuantileNetwork(BasePolicy):
         # π·i for i = 0..n_cos-1 (i starts at 0, as in Dabney et al. and Lin et al.)
         self.register_buffer("cos_frequencies", th.arange(n_cos, dtype=th.float32) * math.pi, persistent=False)
 
+    @property
+    def device(self) -> th.device:
+        """The device of the network (read from a buffer: BaseModel's walk over all parameters costs ~10 us a call)."""
+        return self.cos_frequencies.device
+
     def embed_taus(self, taus: th.Tensor) -> th.Tensor:
         """
         :param taus: Fractions, shape ``(batch_size, n_tau)``
@@ -316,9 +321,9 @@ class IQNPolicy(BasePolicy):
         self.risk_adapter: RiskAdapter | None = None
         self.alpha: float | np.ndarray = 1.0
         self.set_alpha(alpha)
-        # CVaR levels used by the last call to predict(), one per sample (for logging)
-        self.last_alpha: np.ndarray | None = None
-        self._call_alpha: np.ndarray | None = None
+        # Per-call acting state in a plain object: nn.Module.__setattr__ costs several microseconds per assignment,
+        # and predict() runs at every environment step
+        self._acting = _ActingState()
 
         self.net_args = {
             "observation_space": self.observation_space,
@@ -371,6 +376,22 @@ class IQNPolicy(BasePolicy):
             lr=lr_schedule(1),
             **self.optimizer_kwargs,
         )
+
+    @property
+    def device(self) -> th.device:
+        quantile_net = self._modules.get("quantile_net")
+        if isinstance(quantile_net, ImplicitQuantileNetwork):
+            return quantile_net.device  # BaseModel's walk over all parameters costs ~10 us a call, several a step
+        return super().device
+
+    @property
+    def last_alpha(self) -> np.ndarray | None:
+        """CVaR levels used by the last call to :meth:`predict`, one per sample (for logging)."""
+        return self._acting.last_alpha
+
+    @last_alpha.setter
+    def last_alpha(self, value: np.ndarray | None) -> None:
+        self._acting.last_alpha = value
 
     def make_quantile_net(self) -> ImplicitQuantileNetwork:
         # Make sure we always have separate networks for features extractors etc
@@ -438,7 +459,7 @@ class IQNPolicy(BasePolicy):
 
     def _predict(self, obs: PyTorchObs, deterministic: bool = True, alpha: float | np.ndarray | None = None) -> th.Tensor:
         if alpha is None:
-            alpha = self._call_alpha
+            alpha = self._acting.call_alpha
         q_values = self.q_values(obs, deterministic, alpha)  # (batch_size, n_actions)
         if self.q_value_hook is not None:
             q_values = self.q_value_hook(obs, q_values)
@@ -474,20 +495,20 @@ class IQNPolicy(BasePolicy):
                 quantiles = self.risk_neutral_quantiles(batched)
             alpha = np.asarray(self.risk_adapter.alpha(batched, quantiles), dtype=np.float32).reshape(-1)
             check_alpha(alpha)
-        self._call_alpha = alpha
+        self._acting.call_alpha = alpha
         try:
             actions, state = super().predict(observation, state, episode_start, deterministic)
         finally:
-            self._call_alpha = None
+            self._acting.call_alpha = None
         observe_actions = getattr(self.risk_adapter, "observe_actions", None)
         if observe_actions is not None:
             observe_actions(batched, np.asarray(actions).reshape(batch_size), lambda taus: self.quantiles_at(batched, taus))
         if alpha is not None:
-            self.last_alpha = alpha
+            self._acting.last_alpha = alpha
         elif np.ndim(self.alpha) == 0:
-            self.last_alpha = np.full(batch_size, self.alpha, dtype=np.float32)
+            self._acting.last_alpha = np.full(batch_size, self.alpha, dtype=np.float32)
         else:
-            self.last_alpha = np.asarray(self.alpha, dtype=np.float32)
+            self._acting.last_alpha = np.asarray(self.alpha, dtype=np.float32)
         return actions, state
 
     def risk_neutral_quantiles(self, observation: np.ndarray | dict[str, np.ndarray] | PyTorchObs) -> th.Tensor:
@@ -566,6 +587,16 @@ class IQNPolicy(BasePolicy):
             return
         self.quantile_net.set_training_mode(mode)
         self.training = mode
+
+
+class _ActingState:
+    """What one call to :meth:`IQNPolicy.predict` hands to ``_predict`` and leaves for logging."""
+
+    __slots__ = ("call_alpha", "last_alpha")
+
+    def __init__(self) -> None:
+        self.call_alpha: np.ndarray | None = None  # the risk adapter's levels for the call in progress
+        self.last_alpha: np.ndarray | None = None  # the levels of the last call, one per sample
 
 
 def _add_batch_dim(observation: np.ndarray | dict[str, np.ndarray]) -> np.ndarray | dict[str, np.ndarray]:
