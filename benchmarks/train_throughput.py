@@ -1,36 +1,59 @@
-"""Training throughput of IQN vs sb3-contrib's QR-DQN, measured in the same run; prints JSON.
+"""Training throughput and decision latency of IQN, with sb3-contrib's QR-DQN measured in the same run; prints JSON.
 
-- ``grad_step_ms``: milliseconds per gradient step (replay sampling included) at several batch sizes, on a replay
+Everything issue 3 asks to be measured, on one torch thread unless ``--threads`` says otherwise:
+
+- ``grad_step_ms``: milliseconds per gradient step (replay sampling included) at batch 32 / 64 / 256 on a replay
   buffer of real MultiRobotVecEnv transitions. IQN uses ``MultiRobotPolicy`` (Lin et al.'s network, N = N' = 8);
-  QR-DQN uses the same entity encoders and head (``MultiRobotExtractor`` + ``[156, 156]``) with as many quantiles (8).
-- ``learn_steps_per_s``: env steps per second of ``learn()`` on CartPole-v1 (train_freq 4, [64, 64]-sized nets).
+  QR-DQN the same entity encoders and head (``MultiRobotExtractor`` + ``[156, 156]``) with as many quantiles (8).
+  ``gemm_floor_ms`` is the time of the matrix products alone of one IQN step (online and target forward, backward),
+  each product timed here on random tensors of its shape: no implementation of this network on this CPU in float32
+  can do a step faster. The reference (Lin et al.'s ``Agent.train()``) is *documented*: 4.40 ms at batch 32 on one
+  thread of this machine (``shared/docs/reference_lin_stack.md`` §8c), not measured by this script.
+- ``decision_ms``: one deterministic ``predict`` (K = 32 fractions) for a batch of 1 and of 12 robots; the
+  reference's documented 0.31 ms (1 robot) and 0.84 ms (12 robots in one forward).
+- ``maritime_learn``: transitions (slot steps) per second of ``learn()`` on the Maritime curriculum's first stage
+  (21 slots = 7 worlds x 3 robots, the reference replay ratio: one batch-32 update per VecEnv step of 21
+  transitions), IQN vs QR-DQN on the same env and settings, after the warm-up.
+- ``cartpole_learn``: env steps per second of ``learn()`` on CartPole-v1 (train_freq 4, batch 32), in two pairings:
+  ``small`` (IQN torso [64] + head [64], N = N' = 8, K = 32 vs QR-DQN [64, 64] with 8 quantiles) and ``wide`` (the
+  issue's baseline, QR-DQN [256, 256] with 32 quantiles, vs IQN [256] + [256] with N = N' = 8 and with
+  N = N' = 32, K = 32). Tianshou 2.0.1's IQN (K = 32, N = N' = 8, Net[64]) is documented at 546 env steps/s here
+  (``shared/docs/peers.md`` §C.3), not measured by this script.
 
-Usage: ``python benchmarks/train_throughput.py [--updates 200] [--threads 1]``
+Ratios (``ratios``) are against the baseline measured in the same run, except those marked ``documented``.
+
+Usage: ``python benchmarks/train_throughput.py [--updates 200] [--threads 1] [--quick]``
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import time
-from typing import Any
+import os
 
-import torch as th
-from sb3_contrib import QRDQN
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from guider_envs import ScenarioConfig
-from sb3_guider import MultiRobotReplayBuffer, MultiRobotVecEnv
-from sb3_guider.iqn import IQN
-from sb3_guider.iqn.policies import MultiRobotExtractor
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
+from sb3_contrib import QRDQN  # noqa: E402
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm  # noqa: E402
+from torch import nn  # noqa: E402
+
+from guider_envs import ScenarioConfig, paper_curriculum  # noqa: E402
+from sb3_guider import MultiRobotReplayBuffer, MultiRobotVecEnv  # noqa: E402
+from sb3_guider.iqn import IQN  # noqa: E402
+from sb3_guider.iqn.policies import ImplicitQuantileNetwork, MultiRobotExtractor  # noqa: E402
 
 N_QUANTILES = 8
-
-
-def fill_buffer(model: OffPolicyAlgorithm, n_transitions: int) -> None:
-    """Collect random-action transitions into the model's replay buffer (``learning_starts`` > n_transitions)."""
-    model.learn(n_transitions)
+#: Documented elsewhere, not measured here (see the module docstring).
+REFERENCE_GRAD_STEP_MS_B32 = 4.40
+REFERENCE_DECISION_MS = {"1": 0.31, "12": 0.84}
+TIANSHOU_IQN_CARTPOLE_STEPS_PER_S = 546
 
 
 def grad_step_ms(model: OffPolicyAlgorithm, batch_size: int, n_updates: int) -> float:
@@ -51,7 +74,90 @@ def multi_robot_models(seed: int) -> dict[str, OffPolicyAlgorithm]:
     return {"IQN": iqn, "QRDQN": qrdqn}
 
 
-def learn_steps_per_s(model: OffPolicyAlgorithm, total_timesteps: int) -> float:
+def _time_ms(fn: Any, repeats: int) -> float:
+    for _ in range(10):
+        fn()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return 1000.0 * (time.perf_counter() - start) / repeats
+
+
+def gemm_floor_ms(net: ImplicitQuantileNetwork, batch_size: int, n_tau: int, repeats: int = 100) -> float:
+    """
+    Time of the matrix products of one IQN gradient step of ``net`` (no other work), each timed on random tensors.
+
+    Online and target forward (every Linear: ``batch_size`` rows before the Hadamard product, ``batch_size * n_tau``
+    after it), then the backward of the online network: the weight gradient of every Linear and the input gradient
+    of every Linear whose input needs one (not the layers that read the observation or the cosine features).
+    """
+    rows_after = batch_size * n_tau
+    after = {id(m) for m in [*net.tau_embedding.modules(), *net.head.modules()]}
+    input_layers = {id(m) for m in net.tau_embedding.modules()}
+    extractor = net.features_extractor
+    if isinstance(extractor, MultiRobotExtractor):  # each encoder reads the observation
+        input_layers |= {id(m) for m in extractor.modules()}
+    elif net.torso:
+        input_layers.add(id(next(m for m in net.torso.modules() if isinstance(m, nn.Linear))))
+    total = 0.0
+    for layer in net.modules():
+        if not isinstance(layer, nn.Linear):
+            continue
+        rows = rows_after if id(layer) in after else batch_size
+        x = th.randn(rows, layer.in_features)
+        w = th.randn(layer.out_features, layer.in_features)
+        grad = th.randn(rows, layer.out_features)
+        forward = _time_ms(lambda x=x, w=w: x @ w.t(), repeats)
+        weight_grad = _time_ms(lambda x=x, grad=grad: grad.t() @ x, repeats)
+        input_grad = 0.0 if id(layer) in input_layers else _time_ms(lambda w=w, grad=grad: grad @ w, repeats)
+        total += 2 * forward + weight_grad + input_grad  # online + target forward, online backward
+    return total
+
+
+def decision_ms(model: IQN, n_robots: int, repeats: int) -> float:
+    venv = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=n_robots, n_obstacles=5, n_vortices=2), seed=1)
+    observations = venv.reset()  # (n_robots, 39)
+    return _time_ms(lambda: model.predict(observations, deterministic=True), repeats)
+
+
+def maritime_learn_steps_per_s(algo: str, vec_env_steps: int, seed: int) -> float:
+    """Slot steps per second of learn() on the first curriculum stage (21 slots), after 2,100 warm-up transitions."""
+    curriculum = paper_curriculum(currents=True, stage_steps=500_000)
+    venv = MultiRobotVecEnv("maritime", curriculum=curriculum, n_slots=21, seed=seed)
+    common: dict[str, Any] = dict(
+        replay_buffer_class=MultiRobotReplayBuffer, learning_starts=2000, buffer_size=200_000, batch_size=32,
+        target_update_interval=10_000, seed=seed, device="cpu",
+    )  # fmt: skip
+    if algo == "IQN":
+        model: OffPolicyAlgorithm = IQN("MultiRobotPolicy", venv, train_freq=20, **common)
+    else:  # QR-DQN counts train_freq in VecEnv steps: 1 step of 21 transitions, as IQN's 20 transitions rounds to
+        kwargs = dict(features_extractor_class=MultiRobotExtractor, net_arch=[156, 156], n_quantiles=N_QUANTILES)
+        model = QRDQN("MlpPolicy", venv, train_freq=1, policy_kwargs=kwargs, max_grad_norm=0.5, **common)
+    model.learn(2100)
+    start = time.perf_counter()
+    model.learn(vec_env_steps * 21, reset_num_timesteps=False)
+    return vec_env_steps * 21 / (time.perf_counter() - start)
+
+
+def cartpole_models(seed: int) -> dict[str, dict[str, Any]]:
+    common: dict[str, Any] = dict(learning_starts=1000, train_freq=4, batch_size=32, seed=seed, device="cpu")
+    small, wide = dict(torso_arch=[64], net_arch=[64]), dict(torso_arch=[256], net_arch=[256])
+    env = "CartPole-v1"
+    return {
+        "small": {
+            "QRDQN": lambda: QRDQN("MlpPolicy", env, policy_kwargs=dict(net_arch=[64, 64], n_quantiles=N_QUANTILES), **common),
+            "IQN": lambda: IQN("MlpPolicy", env, policy_kwargs=small, **common),
+        },
+        "wide": {
+            "QRDQN": lambda: QRDQN("MlpPolicy", env, policy_kwargs=dict(net_arch=[256, 256], n_quantiles=32), **common),
+            "IQN": lambda: IQN("MlpPolicy", env, policy_kwargs=wide, **common),
+            "IQN_N32": lambda: IQN("MlpPolicy", env, n_tau_train=32, n_tau_target=32, policy_kwargs=wide, **common),
+        },
+    }
+
+
+def learn_steps_per_s(make: Any, total_timesteps: int) -> float:
+    model = make()
     start = time.perf_counter()
     model.learn(total_timesteps)
     return total_timesteps / (time.perf_counter() - start)
@@ -61,37 +167,67 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=200, help="gradient steps timed per batch size")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[32, 64, 256])
-    parser.add_argument("--learn-steps", type=int, default=5000, help="CartPole learn() steps per algorithm")
+    parser.add_argument("--learn-steps", type=int, default=6000, help="CartPole learn() steps per algorithm")
+    parser.add_argument("--maritime-steps", type=int, default=600, help="timed Maritime VecEnv steps per algorithm")
+    parser.add_argument("--repeats", type=int, default=2, help="learn() repetitions (the median is reported)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="tiny sizes (a smoke test of the script, not a measurement)")
     args = parser.parse_args()
+    if args.quick:
+        args.updates, args.batch_sizes, args.learn_steps, args.maritime_steps, args.repeats = 20, [32], 1200, 20, 1
     th.set_num_threads(args.threads)
 
     result: dict[str, Any] = {
         "torch": th.__version__,
         "threads": args.threads,
         "machine": platform.processor() or platform.machine(),
+        "load_average_start": [round(x, 2) for x in os.getloadavg()],
         "n_quantiles": N_QUANTILES,
         "grad_step_ms": {},
-        "learn_steps_per_s": {},
     }
     models = multi_robot_models(args.seed)
     for model in models.values():
-        fill_buffer(model, 3000)
+        model.learn(3000)  # random-action transitions into the buffer (learning_starts is never reached)
     for batch_size in args.batch_sizes:
-        # Interleave the algorithms so that machine noise hits both alike
-        for name, model in models.items():
+        for name, model in models.items():  # interleaved, so that machine noise hits both alike
             result["grad_step_ms"].setdefault(name, {})[str(batch_size)] = round(
                 grad_step_ms(model, batch_size, args.updates), 3
             )
+    iqn = models["IQN"]
+    assert isinstance(iqn, IQN)
+    result["gemm_floor_ms"] = {str(b): round(gemm_floor_ms(iqn.quantile_net, b, N_QUANTILES), 3) for b in args.batch_sizes}
+    result["decision_ms"] = {str(n): round(decision_ms(iqn, n, 20 * args.updates), 3) for n in (1, 12)}
 
-    common: dict[str, Any] = dict(learning_starts=1000, train_freq=4, batch_size=32, seed=args.seed, device="cpu")
-    cartpole = {
-        "IQN": IQN("MlpPolicy", "CartPole-v1", policy_kwargs=dict(torso_arch=[64], net_arch=[64]), **common),
-        "QRDQN": QRDQN("MlpPolicy", "CartPole-v1", policy_kwargs=dict(net_arch=[64, 64], n_quantiles=N_QUANTILES), **common),
+    maritime_runs: dict[str, list[float]] = {"IQN": [], "QRDQN": []}
+    cartpole: dict[str, dict[str, list[float]]] = {}
+    for _ in range(args.repeats):
+        for name in maritime_runs:
+            maritime_runs[name].append(maritime_learn_steps_per_s(name, args.maritime_steps, args.seed))
+        for pairing, makers in cartpole_models(args.seed).items():
+            for name, make in makers.items():
+                cartpole.setdefault(pairing, {}).setdefault(name, []).append(learn_steps_per_s(make, args.learn_steps))
+    result["maritime_learn_steps_per_s"] = {name: round(float(np.median(v)), 1) for name, v in maritime_runs.items()}
+    maritime = result["maritime_learn_steps_per_s"]
+    result["cartpole_learn_steps_per_s"] = {
+        pairing: {name: round(float(np.median(v)), 1) for name, v in runs.items()} for pairing, runs in cartpole.items()
     }
-    for name, model in cartpole.items():
-        result["learn_steps_per_s"][name] = round(learn_steps_per_s(model, args.learn_steps), 1)
+    cp = result["cartpole_learn_steps_per_s"]
+    result["ratios"] = {
+        "maritime_learn_iqn_vs_qrdqn": round(maritime["IQN"] / maritime["QRDQN"], 3),
+        "cartpole_small_iqn_vs_qrdqn": round(cp["small"]["IQN"] / cp["small"]["QRDQN"], 3),
+        "cartpole_wide_iqn_vs_qrdqn": round(cp["wide"]["IQN"] / cp["wide"]["QRDQN"], 3),
+        "cartpole_wide_iqn_n32_vs_qrdqn": round(cp["wide"]["IQN_N32"] / cp["wide"]["QRDQN"], 3),
+        "cartpole_small_iqn_vs_tianshou_documented": round(cp["small"]["IQN"] / TIANSHOU_IQN_CARTPOLE_STEPS_PER_S, 3),
+        "decision_reference_documented_vs_iqn": {
+            n: round(REFERENCE_DECISION_MS[n] / ms, 3) for n, ms in result["decision_ms"].items()
+        },
+    }
+    if "32" in result["grad_step_ms"]["IQN"]:
+        iqn_b32 = result["grad_step_ms"]["IQN"]["32"]
+        result["ratios"]["grad_step_b32_reference_documented_vs_iqn"] = round(REFERENCE_GRAD_STEP_MS_B32 / iqn_b32, 3)
+        result["ratios"]["grad_step_b32_iqn_vs_gemm_floor"] = round(iqn_b32 / result["gemm_floor_ms"]["32"], 3)
+    result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     print(json.dumps(result, indent=2))
 
 

@@ -432,15 +432,21 @@ class IQNPolicy(BasePolicy):
         :param batch_size: Number of samples
         :param deterministic: Use the midpoint grid instead of uniform draws
         :param alpha: CVaR levels (scalar or ``(batch_size,)``); defaults to ``self.alpha``
-        :return: Fractions, shape ``(batch_size, n_tau_act)``
+        :return: Fractions, shape ``(batch_size, n_tau_act)``, or ``(1, n_tau_act)`` (the same for every sample, which
+            the networks broadcast) when deterministic with one CVaR level or a distortion for all samples
         """
+        if alpha is None:
+            alpha = self.alpha
+        # One row for all samples when they share it: the fraction embedding is then computed K times, not B * K
+        shared = deterministic and (self.risk_distortion is not None or np.ndim(alpha) == 0)
+        rows = 1 if shared else batch_size
         if deterministic:
-            base = midpoint_fractions(batch_size, self.n_tau_act, self.device)
+            base = midpoint_fractions(rows, self.n_tau_act, self.device)
         else:
             base = th.rand(batch_size, self.n_tau_act, device=self.device)
         if self.risk_distortion is not None:
             return self.risk_distortion(base)
-        return self._alpha_tensor(batch_size, alpha) * base  # (batch_size, n_tau_act)
+        return self._alpha_tensor(rows, alpha) * base  # (rows, n_tau_act)
 
     def q_values(self, obs: PyTorchObs, deterministic: bool = False, alpha: float | np.ndarray | None = None) -> th.Tensor:
         """

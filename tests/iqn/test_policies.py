@@ -14,7 +14,10 @@ def lr_schedule(_progress):
 
 
 class StubQuantiles(nn.Module):
-    """Z(s, τ)[a] = offsets[a] + slopes[a] * τ, independent of s; records the fractions it was asked for."""
+    """
+    Z(s, τ)[a] = offsets[a] + slopes[a] * τ, independent of s; records the fractions it was asked for. Fractions of
+    shape (1, n_tau) are shared by every row, as the quantile networks broadcast them.
+    """
 
     def __init__(self, offsets, slopes):
         super().__init__()
@@ -24,7 +27,8 @@ class StubQuantiles(nn.Module):
 
     def forward(self, obs, taus):
         self.last_taus = taus
-        return self.offsets + self.slopes * taus.unsqueeze(-1)  # (batch_size, n_tau, n_actions)
+        quantiles = self.offsets + self.slopes * taus.unsqueeze(-1)  # (batch_size or 1, n_tau, n_actions)
+        return quantiles.expand(obs.shape[0], -1, -1)
 
     def set_training_mode(self, mode):
         pass
@@ -198,3 +202,17 @@ def test_policy_save_load_roundtrip(tmp_path):
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], before)
     np.testing.assert_allclose(loaded.alpha, [0.3, 0.6])
     assert loaded.net_arch == [16] and loaded.torso_arch == [8]
+
+
+def test_deterministic_acting_shares_one_fraction_row_and_matches_the_per_row_values():
+    policy = make_policy(n_actions=3, obs_dim=4, alpha=0.6)
+    obs = th.randn(5, 4)
+    taus = policy.acting_taus(5, deterministic=True)
+    assert taus.shape == (1, 32)  # one row, broadcast by the network
+    with th.no_grad():
+        shared = policy.q_values(obs, deterministic=True)
+        per_row = policy.quantile_net(obs, taus.expand(5, -1)).mean(dim=1)
+    th.testing.assert_close(shared, per_row)
+    # per-sample levels and random fractions keep one row per sample
+    assert policy.acting_taus(5, deterministic=True, alpha=np.full(5, 0.5, dtype=np.float32)).shape == (5, 32)
+    assert policy.acting_taus(5, deterministic=False).shape == (5, 32)
