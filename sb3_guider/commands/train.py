@@ -90,6 +90,13 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
     parser.add_argument("--log-interval", type=int, default=200, help="robot episodes between log dumps (SB3's log_interval)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1: this network's products are small; on a 2-core machine two threads were "
+        "15 %% faster when idle and 3x slower when another job ran). Results are reproducible for a fixed value",
+    )
     parser.add_argument("--verbose", type=int, default=0)
     parser.set_defaults(func=train_main)
     return parser
@@ -285,6 +292,7 @@ def _resolve(args: argparse.Namespace) -> dict[str, Any]:
         ("--eval-every", args.eval_every, 0),
         ("--eval-episodes", args.eval_episodes, 1),
         ("--log-interval", args.log_interval, 1),
+        ("--threads", args.threads, 1),
     ):
         if value < low:
             raise ValueError(f"{flag} must be >= {low}, got {value}")
@@ -371,12 +379,23 @@ def build_model(
 
 def run_train(args: argparse.Namespace) -> dict[str, Any]:
     """
-    Build (or resume) and train the model; save ``DIR/final_model.zip``.
+    Build (or resume) and train the model with ``args.threads`` torch threads; save ``DIR/final_model.zip``.
 
     :param args: Parsed ``guider train`` arguments.
     :return: A summary (``num_timesteps``, ``joint_steps``, ``resumed_from``...).
     """
+    import torch as th
+
     config = _resolve(args)
+    previous_threads = th.get_num_threads()
+    th.set_num_threads(args.threads)
+    try:
+        return _run_resolved(args, config)
+    finally:
+        th.set_num_threads(previous_threads)  # in-process callers (guider reproduce) keep their own setting
+
+
+def _run_resolved(args: argparse.Namespace, config: dict[str, Any]) -> dict[str, Any]:
     out = Path(args.out)
     _check_run_file(out, config)
 

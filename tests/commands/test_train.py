@@ -121,6 +121,7 @@ def test_train_with_guidance_stores_the_pgm_and_resumes(tmp_path, preset, capsys
         ("target_mode: greedy\n", ["--algo", "ieqn"], "unknown key(s) ['target_mode'] for ieqn"),
         (TINY, ["--guidance", "missing.pt"], "--guidance: no PGM file"),
         (TINY, ["--percentile", "100"], "--percentile"),
+        (TINY, ["--threads", "0"], "--threads must be >= 1"),
     ],
 )
 def test_bad_presets_and_paths_exit_2_before_training(tmp_path, capsys, text, extra, message):
@@ -131,6 +132,17 @@ def test_bad_presets_and_paths_exit_2_before_training(tmp_path, capsys, text, ex
     err = capsys.readouterr().err
     assert "guider train: error:" in err and message in err
     assert not out.exists()
+
+
+def test_train_runs_on_the_requested_threads_and_gives_the_caller_its_setting_back(tmp_path, preset, capsys, monkeypatch):
+    from sb3_guider.commands import train
+
+    seen = []
+    real = train._run_resolved
+    monkeypatch.setattr(train, "_run_resolved", lambda args, config: seen.append(th.get_num_threads()) or real(args, config))
+    code, _ = _train(tmp_path / "run", preset, capsys, "--timesteps", "105", "--threads", "2")
+    assert code == 0 and seen == [2]
+    assert th.get_num_threads() == 1  # the fixture's setting, restored
 
 
 def test_missing_preset_and_timesteps_exit_2(tmp_path, capsys):
