@@ -591,7 +591,14 @@ class IQNPolicy(BasePolicy):
         # predict() calls this at every step; walking all submodules each time costs ~10 % of a CartPole run.
         if self.training == mode and self.quantile_net.training == mode:
             return
-        self.quantile_net.set_training_mode(mode)
+        modules = list(self.quantile_net.modules())
+        if all(type(module).train is nn.Module.train for module in modules):
+            # What nn.Module.train() does to each module, without its recursive calls and __setattr__ checks (a third
+            # of the cost for Lin's network; twice per training round). Modules with their own train() get it called.
+            for module in modules:
+                object.__setattr__(module, "training", mode)
+        else:
+            self.quantile_net.set_training_mode(mode)
         self.training = mode
 
 

@@ -216,3 +216,21 @@ def test_deterministic_acting_shares_one_fraction_row_and_matches_the_per_row_va
     # per-sample levels and random fractions keep one row per sample
     assert policy.acting_taus(5, deterministic=True, alpha=np.full(5, 0.5, dtype=np.float32)).shape == (5, 32)
     assert policy.acting_taus(5, deterministic=False).shape == (5, 32)
+
+
+def test_training_mode_reaches_every_module_of_the_quantile_network_and_respects_train_overrides():
+    policy = make_policy(n_actions=3, obs_dim=4, net_arch=[8], torso_arch=[8])
+    policy.set_training_mode(True)
+    assert all(module.training for module in policy.quantile_net.modules())
+    policy.set_training_mode(False)
+    assert not any(module.training for module in policy.quantile_net.modules())
+    assert not any(module.training for module in policy.quantile_net_target.modules())
+
+    class KeepsDropoutOn(nn.Dropout):
+        def train(self, mode=True):  # a module with its own train(): must be called
+            return super().train(True)
+
+    policy.quantile_net.head.append(KeepsDropoutOn(0.5))
+    policy.set_training_mode(True)
+    policy.set_training_mode(False)
+    assert policy.quantile_net.head[-1].training and not policy.quantile_net.head[0].training
