@@ -22,9 +22,11 @@ def _check(predictions: th.Tensor, targets: th.Tensor, taus: th.Tensor, reductio
 def _asymmetric_loss(predictions: th.Tensor, targets: th.Tensor, taus: th.Tensor, power: int, reduction: str) -> th.Tensor:
     _check(predictions, targets, taus, reduction)
     delta = targets.unsqueeze(-2) - predictions.unsqueeze(-1)  # (batch_size, n_tau, n_target_tau)
-    weight = (taus.unsqueeze(-1) - (delta.detach() < 0).to(taus.dtype)).abs()  # (batch_size, n_tau, n_target_tau)
+    with th.no_grad():
+        tau = taus.unsqueeze(-1)  # (batch_size, n_tau, 1)
+        weight = th.where(delta < 0, 1.0 - tau, tau)  # |τ_i − 1{δ_ij < 0}|, (batch_size, n_tau, n_target_tau)
     pairwise = weight * (delta.square() if power == 2 else delta.abs())  # (batch_size, n_tau, n_target_tau)
-    per_sample = pairwise.mean(dim=-1).sum(dim=-1)  # (batch_size,)
+    per_sample = pairwise.sum(dim=(1, 2)) / delta.shape[-1]  # (batch_size,)
     if reduction == "none":
         return per_sample
     return per_sample.mean()
