@@ -55,7 +55,7 @@ class LearningCurveCallback(BaseCallback):
         with self.path.open("w", newline="") as file:
             writer = csv.writer(file)
             writer.writerow(CURVE_COLUMNS)
-            writer.writerows([_format(row[c]) for c in CURVE_COLUMNS] for row in kept)
+            writer.writerows([format_csv_value(row[c]) for c in CURVE_COLUMNS] for row in kept)
         if kept:
             self._totals = {key: int(kept[-1][key]) for key in self._totals}
 
@@ -83,11 +83,12 @@ class LearningCurveCallback(BaseCallback):
         means = window.mean(axis=0) if len(window) else np.full(3, np.nan)
         row = [self.num_timesteps, joint, stage, *self._totals.values(), *means]
         with self.path.open("a", newline="") as file:
-            csv.writer(file).writerow([_format(value) for value in row])
+            csv.writer(file).writerow([format_csv_value(value) for value in row])
         self._window.clear()
 
 
-def _format(value: Any) -> str:
+def format_csv_value(value: Any) -> str:
+    """A CSV cell of a curve or evaluation row: integers as they are, floats to 6 digits, NaN/inf as empty."""
     if isinstance(value, (float, np.floating)):
         return "" if not np.isfinite(value) else f"{float(value):.6g}"
     return str(int(value))
@@ -101,10 +102,25 @@ def read_curve(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     :return: One dict per row (empty rates read as NaN).
     :raises ValueError: When the header is not the expected one.
     """
+    return read_csv_rows(path, CURVE_COLUMNS, "learning-curve")
+
+
+def read_csv_rows(path: str | os.PathLike[str], columns: tuple[str, ...], kind: str) -> list[dict[str, float]]:
+    """
+    Read a CSV of numbers with the header ``columns`` (empty cells read as NaN).
+
+    :param path: The file.
+    :param columns: The expected header.
+    :param kind: What the file is, for the error message ("learning-curve", "evaluation").
+    :return: One dict per row.
+    :raises ValueError: When the header is not ``columns``.
+    """
     with Path(path).open(newline="") as file:
         reader = csv.reader(file)
         header = next(reader, None)
-        if header is None or tuple(header) != CURVE_COLUMNS:
-            raise ValueError(f"{path}: not a learning-curve file (header {header!r}, expected {list(CURVE_COLUMNS)})")
-        rows = [dict(zip(CURVE_COLUMNS, row, strict=True)) for row in reader]
+        if header is None or tuple(header) != columns:
+            raise ValueError(
+                f"{path}: not {'an' if kind[0] in 'aeiou' else 'a'} {kind} file (header {header!r}, expected {list(columns)})"
+            )
+        rows = [dict(zip(columns, row, strict=True)) for row in reader]
     return [{key: float(value) if value else float("nan") for key, value in row.items()} for row in rows]

@@ -50,6 +50,7 @@ from stable_baselines3.common.logger import Figure
 from guider_envs import BatchedWorld, PhysicsConfig, RewardConfig, ScenarioConfig, ScenarioError, generate_scenario
 from guider_envs.config import resolve_world
 from guider_envs.world import N_ACTIONS
+from sb3_guider.common.callbacks import format_csv_value, read_csv_rows
 from sb3_guider.common.vec_env import MultiRobotVecEnv
 from sb3_guider.evaluation.methods import MethodSpec, RiskAdaptedModel
 from sb3_guider.evaluation.metrics import EpisodeRecord, condition_metrics
@@ -222,7 +223,7 @@ class GuiderEvalCallback(BaseCallback):
         with path.open("w", newline="") as file:
             writer = csv.writer(file)
             writer.writerow(EVAL_COLUMNS)
-            writer.writerows([_csv_value(row[column]) for column in EVAL_COLUMNS] for row in kept)
+            writer.writerows([format_csv_value(row[column]) for column in EVAL_COLUMNS] for row in kept)
 
     def _append_log(self, scenario: ScenarioConfig, metrics: dict[str, float]) -> None:
         assert self.log_path is not None
@@ -232,7 +233,7 @@ class GuiderEvalCallback(BaseCallback):
         values = {"num_timesteps": self.num_timesteps, "joint_steps": joint, "stage": stage, "robots": scenario.n_robots}
         values.update({column: metrics[column] for column in EVAL_COLUMNS[4:]})
         with self.log_path.open("a", newline="") as file:
-            csv.writer(file).writerow([_csv_value(values[column]) for column in EVAL_COLUMNS])
+            csv.writer(file).writerow([format_csv_value(values[column]) for column in EVAL_COLUMNS])
 
     def _restore_best(self) -> None:
         assert self.best_model_save_path is not None
@@ -392,12 +393,6 @@ class GuiderEvalCallback(BaseCallback):
             print(f"New best model (F={metrics['fitness']:.3f}) saved to {self.best_model_save_path / BEST_MODEL}")
 
 
-def _csv_value(value: Any) -> str:
-    if isinstance(value, (float, np.floating)):
-        return "" if not math.isfinite(value) else f"{float(value):.6g}"
-    return str(int(value))
-
-
 def read_evaluations(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     """
     Read an evaluation CSV written by :class:`GuiderEvalCallback` (``log_path``).
@@ -406,10 +401,4 @@ def read_evaluations(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     :return: One dict per evaluation (an empty ``act`` reads as NaN).
     :raises ValueError: When the header is not the expected one.
     """
-    with Path(path).open(newline="") as file:
-        reader = csv.reader(file)
-        header = next(reader, None)
-        if header is None or tuple(header) != EVAL_COLUMNS:
-            raise ValueError(f"{path}: not an evaluation file (header {header!r}, expected {list(EVAL_COLUMNS)})")
-        rows = [dict(zip(EVAL_COLUMNS, row, strict=True)) for row in reader]
-    return [{key: float(value) if value else float("nan") for key, value in row.items()} for row in rows]
+    return read_csv_rows(path, EVAL_COLUMNS, "evaluation")
