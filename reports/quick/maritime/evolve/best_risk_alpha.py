@@ -1,4 +1,4 @@
-# Evolved by `guider evolve`: individual g0-4, fitness -1.69, metrics {'tsr': 0.0, 'cr': 0.6666666666666666, 'act': 42.8, 'isr': 0.3125, 'time_ms': 0.7779589118142338}.
+# Evolved by `guider evolve`: individual g0-4, fitness -1.69, metrics {'tsr': 0.0, 'cr': 0.6666666666666666, 'act': 42.8, 'isr': 0.3125, 'time_ms': 0.11020895049749775}.
 """Time to collision along the relative velocity: cautious when something closes in within a few seconds."""
 
 

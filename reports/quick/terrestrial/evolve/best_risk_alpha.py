@@ -1,4 +1,4 @@
-# Evolved by `guider evolve`: individual g1-5, fitness -0.7291666666666666, metrics {'tsr': 0.0, 'cr': 0.22916666666666666, 'act': 32.5, 'isr': 0.041666666666666664, 'time_ms': 0.24468594600727378}.
+# Evolved by `guider evolve`: individual g1-5, fitness -0.7291666666666666, metrics {'tsr': 0.0, 'cr': 0.22916666666666666, 'act': 32.5, 'isr': 0.041666666666666664, 'time_ms': 0.13930525607719346}.
 """Multistep forward prediction: the smallest predicted gap over the next seconds at constant velocities."""
 
 def risk_alpha(s) -> float:
