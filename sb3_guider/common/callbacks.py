@@ -49,13 +49,7 @@ class LearningCurveCallback(BaseCallback):
         self._window: list[tuple[float, bool, bool]] = []  # (reward, success, collided) since the last row
 
     def _on_training_start(self) -> None:
-        rows = read_curve(self.path) if self.path.is_file() else []
-        kept = [row for row in rows if row["num_timesteps"] <= self.num_timesteps]
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        with self.path.open("w", newline="") as file:
-            writer = csv.writer(file)
-            writer.writerow(CURVE_COLUMNS)
-            writer.writerows([format_csv_value(row[c]) for c in CURVE_COLUMNS] for row in kept)
+        kept = restart_csv(self.path, CURVE_COLUMNS, "learning-curve", self.num_timesteps)
         if kept:
             self._totals = {key: int(kept[-1][key]) for key in self._totals}
 
@@ -103,6 +97,26 @@ def read_curve(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     :raises ValueError: When the header is not the expected one.
     """
     return read_csv_rows(path, CURVE_COLUMNS, "learning-curve")
+
+
+def restart_csv(
+    path: str | os.PathLike[str], columns: tuple[str, ...], kind: str, num_timesteps: int
+) -> list[dict[str, float]]:
+    """
+    (Re)write a CSV's header at the start of training, keeping the rows up to ``num_timesteps`` (those of the run
+    being resumed; a fresh run, ``num_timesteps == 0``, keeps none).
+
+    :return: The rows kept.
+    """
+    path = Path(path)
+    rows = read_csv_rows(path, columns, kind) if path.is_file() and num_timesteps > 0 else []
+    kept = [row for row in rows if row["num_timesteps"] <= num_timesteps]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(columns)
+        writer.writerows([format_csv_value(row[column]) for column in columns] for row in kept)
+    return kept
 
 
 def read_csv_rows(path: str | os.PathLike[str], columns: tuple[str, ...], kind: str) -> list[dict[str, float]]:

@@ -50,7 +50,7 @@ from stable_baselines3.common.logger import Figure
 from guider_envs import BatchedWorld, PhysicsConfig, RewardConfig, ScenarioConfig, ScenarioError, generate_scenario
 from guider_envs.config import resolve_world
 from guider_envs.world import N_ACTIONS
-from sb3_guider.common.callbacks import format_csv_value, read_csv_rows
+from sb3_guider.common.callbacks import format_csv_value, read_csv_rows, restart_csv
 from sb3_guider.common.vec_env import MultiRobotVecEnv
 from sb3_guider.evaluation.methods import MethodSpec, RiskAdaptedModel
 from sb3_guider.evaluation.metrics import EpisodeRecord, condition_metrics
@@ -199,7 +199,7 @@ class GuiderEvalCallback(BaseCallback):
             raise ValueError(f"the model must have {N_ACTIONS} discrete actions, got {self.model.action_space}")
         self._check_scenario(self.current_scenario())
         if self.log_path is not None:
-            self._start_log(self.log_path)
+            restart_csv(self.log_path, EVAL_COLUMNS, "evaluation", self.model.num_timesteps)
         if self.best_model_save_path is not None:
             self.best_model_save_path.mkdir(parents=True, exist_ok=True)
             self._restore_best()
@@ -214,16 +214,6 @@ class GuiderEvalCallback(BaseCallback):
             generate_scenario(scenario, self._physics, seed)
         except ScenarioError as error:
             raise ValueError(f"the evaluation scenario cannot be built (seed {seed}): {error}") from error
-
-    def _start_log(self, path: Path) -> None:
-        """(Re)write the CSV header, keeping the rows of a resumed run up to the model's ``num_timesteps``."""
-        rows = read_evaluations(path) if path.is_file() and self.model.num_timesteps > 0 else []
-        kept = [row for row in rows if row["num_timesteps"] <= self.model.num_timesteps]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with path.open("w", newline="") as file:
-            writer = csv.writer(file)
-            writer.writerow(EVAL_COLUMNS)
-            writer.writerows([format_csv_value(row[column]) for column in EVAL_COLUMNS] for row in kept)
 
     def _append_log(self, scenario: ScenarioConfig, metrics: dict[str, float]) -> None:
         assert self.log_path is not None

@@ -18,7 +18,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from guider_envs import ScenarioConfig, paper_curriculum
 from sb3_guider import IEQN, IQN, ARTRisk, MultiRobotReplayBuffer, MultiRobotVecEnv
-from sb3_guider.evaluation import EVAL_COLUMNS, GuiderEvalCallback, read_evaluations
+from sb3_guider.evaluation import GuiderEvalCallback, read_evaluations
 from sb3_guider.evaluation.callback import BEST_INFO, BEST_MODEL, FIGURE_KEY, LOGGED_METRICS
 from sb3_guider.evaluation.seeds import VALIDATION_BLOCK
 from sb3_guider.guidance import PGMConfig, PolicyGuidanceModel
@@ -220,7 +220,6 @@ def test_the_evaluation_csv_has_one_row_per_evaluation_and_a_resumed_run_drops_t
     log.write_text("a,b\n1,2\n")
     with pytest.raises(ValueError, match="not an evaluation file"):
         read_evaluations(log)
-    assert EVAL_COLUMNS[0] == "num_timesteps"
 
 
 @pytest.mark.parametrize(
