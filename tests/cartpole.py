@@ -15,15 +15,13 @@ def linear_lr(progress_remaining: float) -> float:
     return 2.3e-3 * progress_remaining
 
 
-def assert_learns_cartpole(algo, threshold: float, **policy_kwargs) -> None:
+def assert_learns_cartpole(algo, threshold: float, algo_kwargs: dict | None = None, **policy_kwargs) -> None:
     """``algo`` reaches ``threshold`` within :data:`BUDGET` steps (stopping early) and holds it on fresh episodes."""
     threads = th.get_num_threads()
     th.set_num_threads(1)
     try:
         start = time.perf_counter()
-        model = algo(
-            "MlpPolicy",
-            "CartPole-v1",
+        kwargs = dict(
             learning_rate=linear_lr,
             buffer_size=100_000,
             learning_starts=1000,
@@ -37,6 +35,7 @@ def assert_learns_cartpole(algo, threshold: float, **policy_kwargs) -> None:
             policy_kwargs=dict(torso_arch=[64], net_arch=[64], **policy_kwargs),
             seed=0,
         )
+        model = algo("MlpPolicy", "CartPole-v1", **{**kwargs, **(algo_kwargs or {})})
         eval_env = Monitor(gym.make("CartPole-v1"))
         eval_env.reset(seed=123)
         stop = StopTrainingOnRewardThreshold(reward_threshold=threshold)

@@ -86,6 +86,12 @@ def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--stages", nargs="+", choices=STAGES, default=None, help="run only these stages (default all)")
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="training seeds to run (a subset of the preset's)")
     parser.add_argument("--workers", type=int, default=None, help="worker processes of evolution and evaluation")
+    parser.add_argument(
+        "--learner-process",
+        action="store_true",
+        help="train with the gradient updates in a second process (guider train --learner-process; not part of the "
+        "units' hashes)",
+    )
     parser.add_argument("--dry-run", action="store_true", help="print the plan (units, status, commands) and exit")
     parser.set_defaults(func=reproduce_main)
     return parser
@@ -166,6 +172,8 @@ class Unit:
     :param folder: The unit's output folder (moved aside when its configuration changes).
     :param action: In-process work run after ``argv`` (if any).
     :param always: Rerun every time (cheap units such as the report).
+    :param run_flags: Flags that change how ``argv`` runs, not what it computes (``--learner-process``): passed to the
+        command, left out of the hash, so that a finished unit stays finished without them.
     """
 
     key: str
@@ -176,6 +184,7 @@ class Unit:
     folder: Path | None = None
     action: Callable[[], Any] | None = None
     always: bool = False
+    run_flags: list[str] = field(default_factory=list)
 
     def digest(self) -> str:
         """Hash of the command and the input files' contents."""
@@ -190,7 +199,14 @@ def _run_folder(out: Path, env: str, algo: str, seed: int) -> Path:
     return out / env / "train" / f"{algo}_s{seed}"
 
 
-def plan(preset: dict[str, Any], out: Path, envs: Sequence[str], seeds: Sequence[int], workers: int | None) -> list[Unit]:
+def plan(
+    preset: dict[str, Any],
+    out: Path,
+    envs: Sequence[str],
+    seeds: Sequence[int],
+    workers: int | None,
+    learner_process: bool = False,
+) -> list[Unit]:
     """
     The work units of a run, in execution order.
 
@@ -231,7 +247,8 @@ def plan(preset: dict[str, Any], out: Path, envs: Sequence[str], seeds: Sequence
                     argv += ["--guidance", str(pgm), "--percentile", str(train.get("percentile", 90.0))]
                     inputs = [pgm]
                 outputs = [folder / "final_model.zip", folder / "curve.csv"]
-                units.append(Unit(f"{env}/train/{algo}_s{seed}", "train", argv, inputs, outputs, folder))
+                run_flags = ["--learner-process"] if learner_process else []
+                units.append(Unit(f"{env}/train/{algo}_s{seed}", "train", argv, inputs, outputs, folder, run_flags=run_flags))
 
         checkpoint_seed = evolve.get("checkpoint_seed", preset["seeds"][0])
         phase1 = _run_folder(out, env, "pgm_iqn" if "pgm_iqn" in train["algos"] else "iqn", checkpoint_seed)
@@ -369,12 +386,12 @@ def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
         print(f"{prefix}: configuration changed, old results moved to {_move_aside(unit.folder)}", flush=True)
     print(f"{prefix}: {status} ...", flush=True)
     if unit.argv is not None:
-        print(f"  $ guider {shlex.join(unit.argv)}", flush=True)
+        print(f"  $ guider {shlex.join(unit.argv + unit.run_flags)}", flush=True)
     log.begin(unit.key, digest)
     start = time.perf_counter()
     info: dict[str, Any] = {}
     if unit.argv is not None:
-        args = build_parser().parse_args(unit.argv)
+        args = build_parser().parse_args(unit.argv + unit.run_flags)
         code = int(args.func(args))
         if code != 0:
             raise ValueError(f"{unit.key}: `guider {unit.argv[0]}` exited with status {code}")
@@ -402,7 +419,7 @@ def reproduce_main(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     out = Path(args.out or Path("results") / str(preset.get("name", preset_path.stem)))
-    units = plan(preset, out, envs, seeds, args.workers)
+    units = plan(preset, out, envs, seeds, args.workers, learner_process=args.learner_process)
     stages = set(args.stages or STAGES)
     selected = [u for u in units if u.stage in stages]
     log = StageLog(out / "stages.json")
@@ -411,7 +428,7 @@ def reproduce_main(args: argparse.Namespace) -> int:
         for unit in selected:
             print(f"- {unit.key}: {_status(unit, log)[0]}")
             if unit.argv is not None:
-                print(f"    guider {shlex.join(unit.argv)}")
+                print(f"    guider {shlex.join(unit.argv + unit.run_flags)}")
         return 0
     out.mkdir(parents=True, exist_ok=True)
     # every invocation is kept: a run made in pieces (--stages, --seeds) lists all the commands that made it

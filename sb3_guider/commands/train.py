@@ -97,6 +97,12 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="torch threads (default 1: this network's products are small; on a 2-core machine two threads were "
         "15 %% faster when idle and 3x slower when another job ran). Results are reproducible for a fixed value",
     )
+    parser.add_argument(
+        "--learner-process",
+        action="store_true",
+        help="run the gradient updates in a second process, overlapped with acting and the simulator (uses two cores; "
+        "acting then uses parameters one update round old); each process uses --threads torch threads",
+    )
     parser.add_argument("--verbose", type=int, default=0)
     parser.set_defaults(func=train_main)
     return parser
@@ -429,6 +435,7 @@ def _run_resolved(args: argparse.Namespace, config: dict[str, Any]) -> dict[str,
         model = build_model(
             args.algo, venv, config["hyperparameters"], args.seed, args.device, args.verbose, tensorboard_log=args.tensorboard
         )
+    model.learner_process = args.learner_process  # how to run, not what: not part of run.json
     full = timesteps_for(len(curriculum) * config["stage_steps"], n_slots, curriculum)
     print(
         f"[train] {args.algo} on {args.env}: {total:,} timesteps (slot steps, {n_slots} per VecEnv step) = about "

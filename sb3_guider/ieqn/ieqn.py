@@ -89,6 +89,7 @@ class IEQN(IQN):
     :param risk_adapter: Optional :class:`~sb3_guider.common.risk.RiskAdapter` choosing the CVaR level of every slot
         at acting time (collection and ``predict``); its per-slot state is reset when a slot's episode starts
     :param log_uncertainty: Log ``rollout/uncertainty_mean`` (GUIDER's ``U(s)`` on the imputed quantiles)
+    :param learner_process: Run the gradient updates in a second process, overlapped with acting (see :class:`IQN`)
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
@@ -138,6 +139,7 @@ class IEQN(IQN):
         quantile_loss_trains_expectiles: bool = False,
         risk_adapter: RiskAdapter | None = None,
         log_uncertainty: bool = False,
+        learner_process: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -180,6 +182,7 @@ class IEQN(IQN):
             n_tau_act=n_tau_act,
             risk_adapter=risk_adapter,
             log_uncertainty=log_uncertainty,
+            learner_process=learner_process,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             policy_kwargs=policy_kwargs,
@@ -254,6 +257,8 @@ class IEQN(IQN):
         return loss_e, loss_q
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        if self._delegate_train(gradient_steps, batch_size):
+            return
         # Switch to train mode (this affects batch norm / dropout)
         self.policy.set_training_mode(True)
         # Update learning rate according to schedule

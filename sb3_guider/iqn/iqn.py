@@ -25,6 +25,7 @@ from stable_baselines3.common.type_aliases import (
 from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update, safe_mean
 
 from sb3_guider.common.buffers import is_multi_robot_n_step, multi_robot_n_step_buffer
+from sb3_guider.common.learner_process import LearnerProcess
 from sb3_guider.common.risk import RiskAdapter
 from sb3_guider.iqn.policies import (
     CnnPolicy,
@@ -95,6 +96,9 @@ class IQN(OffPolicyAlgorithm):
     :param risk_adapter: Optional :class:`~sb3_guider.common.risk.RiskAdapter` choosing the CVaR level of every slot
         at acting time (collection and ``predict``); its per-slot state is reset when a slot's episode starts
     :param log_uncertainty: Log ``rollout/uncertainty_mean`` (GUIDER's ``U(s)``, one extra forward pass per step)
+    :param learner_process: Run the gradient updates in a second process, overlapped with acting and the simulator
+        (uses two cores; acting then uses parameters one update round old). See
+        :mod:`sb3_guider.common.learner_process`.
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
@@ -146,6 +150,7 @@ class IQN(OffPolicyAlgorithm):
         target_mode: str = "per_tau_max",
         risk_adapter: RiskAdapter | None = None,
         log_uncertainty: bool = False,
+        learner_process: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -209,6 +214,8 @@ class IQN(OffPolicyAlgorithm):
         self.target_mode = target_mode
         self.risk_adapter = risk_adapter
         self.log_uncertainty = log_uncertainty
+        self.learner_process = learner_process
+        self._learner: LearnerProcess | None = None
         # train_freq in transitions (None: SB3 semantics) and the user's gradient_steps, converted in _setup_model()
         self.train_freq_transitions = train_freq_transitions
         self.gradient_steps_per_update = gradient_steps
@@ -275,12 +282,38 @@ class IQN(OffPolicyAlgorithm):
         self._n_calls += 1
         # Account for multiple environments: each call to step() corresponds to n_envs transitions
         if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
-            polyak_update(self.quantile_net.parameters(), self.quantile_net_target.parameters(), self.tau)
-            # Copy running stats, see https://github.com/DLR-RM/stable-baselines3/issues/996
-            polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+            if self._learner is not None:  # the learner process owns the target network: before its next round
+                self._learner.target_updates += 1
+            else:
+                self._update_target_network()
 
         self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
+
+    def _update_target_network(self) -> None:
+        polyak_update(self.quantile_net.parameters(), self.quantile_net_target.parameters(), self.tau)
+        # Copy running stats, see https://github.com/DLR-RM/stable-baselines3/issues/996
+        polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+
+    def _delegate_train(self, gradient_steps: int, batch_size: int) -> bool:
+        """With ``learner_process``: hand the round to the learner process (started on first use); whether it did."""
+        if not self.learner_process:
+            return False
+        if self._learner is None:
+            self._learner = LearnerProcess(self, n_threads=th.get_num_threads())
+        self._learner.update(self, gradient_steps, batch_size)
+        return True
+
+    def _stop_learner(self) -> None:
+        """Bring the learner process's state back and stop it (nothing to do without one)."""
+        learner, self._learner = self._learner, None
+        if learner is None:
+            return
+        try:
+            if not learner.failed:
+                learner.sync(self)
+        finally:
+            learner.close()
 
     def target_quantiles(
         self,
@@ -318,6 +351,8 @@ class IQN(OffPolicyAlgorithm):
             return rewards + (1 - dones) * discounts * next_values
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        if self._delegate_train(gradient_steps, batch_size):
+            return
         # Switch to train mode (this affects batch norm / dropout)
         self.policy.set_training_mode(True)
         # Update learning rate according to schedule
@@ -461,14 +496,23 @@ class IQN(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfIQN:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        try:
+            super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        except BaseException:
+            try:  # keep what the learner process learned, so that the interrupted model can still be saved
+                self._stop_learner()
+            except Exception as error:  # the original exception matters more
+                warnings.warn(f"could not bring the learner process's state back: {error}", stacklevel=2)
+            raise
+        self._stop_learner()
+        return self
 
     def save(
         self,
@@ -483,6 +527,8 @@ class IQN(OffPolicyAlgorithm):
         :param exclude: Parameters to exclude in addition to the default ones
         :param include: Parameters to include even if they are excluded by default
         """
+        if self._learner is not None:  # mid-learn (a checkpoint): the learner process has the current state
+            self._learner.sync(self)
         # SB3 rebuilds the policy from policy_kwargs at load time, so the acting level must be recorded there.
         self.policy_kwargs = {**self.policy_kwargs, "alpha": self.policy.alpha}
         super().save(path, exclude, include)
@@ -502,6 +548,7 @@ class IQN(OffPolicyAlgorithm):
             "ep_collision_buffer",
             "_clip_params",
             "_clip_owner",
+            "_learner",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

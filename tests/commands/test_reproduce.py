@@ -6,7 +6,7 @@ import torch as th
 import yaml
 
 from sb3_guider.cli import main
-from sb3_guider.commands.reproduce import load_reproduce_preset
+from sb3_guider.commands.reproduce import load_reproduce_preset, plan
 
 TINY_TRAIN = "buffer_size: 5000\nlearning_starts: 100\ntarget_update_interval: 200\ntrain_freq: 20\n"
 # one condition of the quick protocol's seeds, short episodes
@@ -97,6 +97,17 @@ def test_reproduce_dry_run_prints_the_plan_without_running(tmp_path, capsys):
     assert "maritime/distill: run" in stdout and "maritime/train/pgm_iqn_s0: waits for" in stdout
     assert "guider train --algo iqn --env maritime" in stdout and "--guidance" in stdout
     assert stdout.count("\n- ") == 5  # distill, train, evolve, evaluate, report
+
+
+def test_the_learner_process_flag_reaches_training_and_leaves_the_hashes_alone(tmp_path):
+    preset, _ = load_reproduce_preset(str(_preset(tmp_path)))
+    plain = {unit.key: unit for unit in plan(preset, tmp_path, ["maritime"], [0], None)}
+    split = {unit.key: unit for unit in plan(preset, tmp_path, ["maritime"], [0], None, learner_process=True)}
+    trains = [key for key in split if "/train/" in key]
+    assert trains and all(split[key].run_flags == ["--learner-process"] for key in trains)
+    assert all(not unit.run_flags for key, unit in split.items() if key not in trains)
+    assert all(split[key].argv == plain[key].argv for key in split)  # the hash covers argv and the inputs' contents
+    assert split["maritime/distill"].digest() == plain["maritime/distill"].digest()
 
 
 def test_a_stage_whose_inputs_are_missing_names_what_to_run_first(tmp_path, capsys):

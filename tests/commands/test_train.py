@@ -111,6 +111,26 @@ def test_train_with_guidance_stores_the_pgm_and_resumes(tmp_path, preset, capsys
     assert algorithm_class(algo).load(out / "final_model.zip", device="cpu").policy.pgm is not None
 
 
+def test_train_with_a_learner_process_keeps_every_update_and_resumes(tmp_path, preset, capsys):
+    from sb3_guider.iqn import IQN
+
+    pgm = _tiny_pgm(tmp_path / "pgm.pt")
+    out = tmp_path / "run"
+    extra = ("--guidance", str(pgm), "--learner-process")
+    code, summary = _train(out, preset, capsys, "--timesteps", "420", *extra)
+    assert code == 0 and summary["num_timesteps"] == 420
+    # 21 slots per VecEnv step, train_freq 20 transitions: one update per VecEnv step after the 100-transition warm-up
+    model = IQN.load(out / "final_model.zip", device="cpu")
+    n_updates = 420 // 21 - 100 // 21
+    assert model._n_updates == n_updates
+    assert {int(state["step"]) for state in model.policy.optimizer.state.values()} == {n_updates}
+    # The checkpoint, saved before the last step's update, holds every update sent before it, brought back
+    assert IQN.load(out / "checkpoints" / "rl_model_420_steps.zip", device="cpu")._n_updates == n_updates - 1
+    code, summary = _train(out, preset, capsys, "--timesteps", "525", *extra)
+    assert code == 0 and summary["resumed_from"].endswith("rl_model_420_steps.zip")
+    assert IQN.load(out / "final_model.zip", device="cpu")._n_updates == n_updates - 1 + 105 // 21
+
+
 @pytest.mark.parametrize(
     ("text", "extra", "message"),
     [

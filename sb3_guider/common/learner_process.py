@@ -1,0 +1,295 @@
+"""
+Gradient updates in a second process, overlapped with acting and simulation (``IQN(..., learner_process=True)``).
+
+An off-policy ``learn()`` on one core alternates between collecting transitions (the policy's forward pass and the
+simulator) and gradient updates; Python's GIL keeps threads from overlapping the two (measured: both got slower).
+:class:`LearnerProcess` runs the updates in a spawned process that holds a replica of the algorithm (policy, target
+network, optimizer, replay buffer) and overlaps them with the collection in the main process:
+
+- Every ``train()`` call of the main process sends the next update round (the replay-buffer rows written since the
+  last round, how many target-network updates ``_on_step`` asked for in between, the progress for the learning-rate
+  schedule), then waits for the *previous* round to finish and copies its online parameters (through shared memory)
+  into the policy. Collection then goes on while the learner trains, and the learner finds its next round waiting
+  when it finishes one, so neither side waits for the other's bookkeeping.
+- The learner's rounds see the same data as in one process (its buffer gets every row before the round that would
+  have sampled it); the one difference is that **acting uses parameters one update round old**.
+- ``save()``, ``learn()``'s end and :meth:`sync` bring the whole state back (online and target networks, optimizer,
+  update count), so checkpoints and ``model.save`` hold exactly what one process would have.
+
+Runs are reproducible from a seed: the learner samples with its own generators, seeded from the model's seed and
+``num_timesteps`` when it starts; the main process's generators serve acting only.
+"""
+
+from __future__ import annotations
+
+import io
+import multiprocessing as mp
+import traceback
+from multiprocessing.connection import Connection
+from multiprocessing.shared_memory import SharedMemory
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.utils import set_random_seed
+
+if TYPE_CHECKING:
+    from sb3_guider.iqn.iqn import IQN
+
+#: Seconds to wait for the learner to start, to answer a round, and to exit.
+START_TIMEOUT_S = 300.0
+ROUND_TIMEOUT_S = 600.0
+EXIT_TIMEOUT_S = 30.0
+
+BufferArrays = dict[str, Any]  # name -> ndarray, or name -> {key: ndarray} for Dict observations
+
+
+def storage_arrays(buffer: ReplayBuffer) -> BufferArrays:
+    """The arrays of ``buffer`` with one entry per position (``shape[0] == buffer_size``), by attribute name."""
+    arrays: BufferArrays = {}
+    for name, value in vars(buffer).items():
+        if isinstance(value, np.ndarray) and value.ndim > 0 and value.shape[0] == buffer.buffer_size:
+            arrays[name] = value
+        elif isinstance(value, dict) and value and all(isinstance(v, np.ndarray) for v in value.values()):
+            if all(v.ndim > 0 and v.shape[0] == buffer.buffer_size for v in value.values()):
+                arrays[name] = value
+    return arrays
+
+
+def _rows_since(buffer: ReplayBuffer, start_pos: int, start_full: bool) -> np.ndarray:
+    """Positions written since the buffer stood at ``(start_pos, start_full)`` (all of them after a whole wrap)."""
+    n_rows = (buffer.pos - start_pos) % buffer.buffer_size
+    if n_rows == 0 and buffer.full and not start_full:  # exactly one wrap
+        n_rows = buffer.buffer_size
+    return (start_pos + np.arange(n_rows)) % buffer.buffer_size
+
+
+def _take(arrays: BufferArrays, rows: np.ndarray) -> BufferArrays:
+    return {
+        name: {key: array[rows] for key, array in value.items()} if isinstance(value, dict) else value[rows]
+        for name, value in arrays.items()
+    }
+
+
+def _put(arrays: BufferArrays, rows: np.ndarray, values: BufferArrays) -> None:
+    for name, value in values.items():
+        if isinstance(value, dict):
+            for key, array in value.items():
+                arrays[name][key][rows] = array
+        else:
+            arrays[name][rows] = value
+
+
+def _parameters(model: IQN) -> list[th.nn.Parameter]:
+    """The parameters that acting reads: the online network's."""
+    return list(model.quantile_net.parameters())
+
+
+class LearnerProcess:
+    """
+    The learner process of one ``learn()`` call of ``model`` (see the module docstring).
+
+    :param model: The algorithm, with its replay buffer filled up to the first update
+    :param n_threads: Torch threads of the learner process
+    """
+
+    def __init__(self, model: IQN, n_threads: int = 1) -> None:
+        buffer = model.replay_buffer
+        if buffer is None:
+            raise ValueError("the model has no replay buffer")
+        self._parameters = _parameters(model)
+        self._sizes = [p.numel() for p in self._parameters]
+        n_parameters = sum(self._sizes)
+        # Two slots, written by alternate rounds: the learner writes one while the main process reads the other
+        self._shared = SharedMemory(create=True, size=2 * 4 * n_parameters)
+        self._slots = th.frombuffer(self._shared.buf, dtype=th.float32, count=2 * n_parameters).view(2, n_parameters)
+        self._arrays = storage_arrays(buffer)
+        self._synced: tuple[int, bool] | None = None  # the buffer's (pos, full) the learner has (None: nothing yet)
+        self._n_sent = 0  # rounds sent
+        self._n_in_flight = 0  # rounds sent and not answered (at most 2)
+        self.target_updates = 0  # target-network updates to do before the next round
+        self.failed = False  # the process failed or exited: its state cannot be brought back
+
+        model_bytes = io.BytesIO()
+        model.save(model_bytes)  # without the replay buffer, which goes over as rows
+        seed = None
+        if model.seed is not None:
+            seed = int(np.random.SeedSequence([model.seed, model.num_timesteps]).generate_state(1)[0])
+        context = mp.get_context("spawn")  # no fork: the parent may hold OpenMP / MKL threads
+        self._connection, child_connection = context.Pipe()
+        self._process = context.Process(
+            target=_learner_main,
+            args=(child_connection, type(model), model_bytes.getvalue(), str(model.device), self._shared.name),
+            kwargs={"seed": seed, "n_threads": n_threads},
+            name="sb3_guider-learner",
+            daemon=True,
+        )
+        try:
+            self._process.start()
+            child_connection.close()
+            self._receive("ready", START_TIMEOUT_S)
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def running(self) -> bool:
+        return self._process.is_alive()
+
+    def _receive(self, expected: str, timeout: float) -> tuple[Any, ...]:
+        try:
+            if not self._connection.poll(timeout):
+                self.failed = True
+                raise RuntimeError(f"the learner process did not answer within {timeout:.0f} s (waiting for {expected!r})")
+            message = self._connection.recv()
+        except (EOFError, OSError):
+            self.failed = True
+            raise RuntimeError(f"the learner process exited (exit code {self._process.exitcode})") from None
+        if message[0] == "error":
+            self.failed = True
+            raise RuntimeError(f"the learner process failed:\n{message[1]}")
+        if message[0] != expected:
+            self.failed = True
+            raise RuntimeError(f"the learner process answered {message[0]!r}, expected {expected!r}")
+        return message[1:]
+
+    def _send(self, kind: str, request: dict[str, Any]) -> None:
+        try:
+            self._connection.send((kind, request))
+        except OSError:  # the process is gone: say why, from its last message if it left one
+            self._receive("error", timeout=1.0)
+
+    def _buffer_delta(self, buffer: ReplayBuffer) -> dict[str, Any]:
+        if self._synced is None:  # the first round: every stored row
+            rows = np.arange(buffer.buffer_size if buffer.full else buffer.pos)
+        else:
+            rows = _rows_since(buffer, *self._synced)
+        self._synced = (buffer.pos, buffer.full)
+        return {"rows": rows, "values": _take(self._arrays, rows), "pos": buffer.pos, "full": buffer.full}
+
+    def _receive_round(self, model: IQN) -> None:
+        """Wait for the oldest round in flight: its log values go to ``model.logger``, its parameters to the policy."""
+        values, excluded, n_updates, slot = self._receive("trained", ROUND_TIMEOUT_S)
+        self._n_in_flight -= 1
+        for key, value in values.items():
+            model.logger.record(key, value, exclude=excluded.get(key))
+        model._n_updates = n_updates
+        with th.no_grad():
+            for parameter, chunk in zip(self._parameters, self._slots[slot].split(self._sizes), strict=True):
+                parameter.copy_(chunk.view_as(parameter))
+
+    def wait(self, model: IQN) -> None:
+        """Wait for every round in flight (the policy then has the learner's newest parameters)."""
+        while self._n_in_flight > 0:
+            self._receive_round(model)
+
+    def update(self, model: IQN, gradient_steps: int, batch_size: int) -> None:
+        """Send ``gradient_steps`` updates of ``batch_size``, then wait for the round before it, if any."""
+        assert model.replay_buffer is not None
+        request = {
+            "slot": self._n_sent % 2,
+            "gradient_steps": gradient_steps,
+            "batch_size": batch_size,
+            "target_updates": self.target_updates,
+            "progress_remaining": model._current_progress_remaining,
+            "num_timesteps": model.num_timesteps,
+            "buffer": self._buffer_delta(model.replay_buffer),
+        }
+        self._send("train", request)
+        self.target_updates = 0
+        self._n_sent += 1
+        self._n_in_flight += 1
+        while self._n_in_flight > 1:
+            self._receive_round(model)
+
+    def sync(self, model: IQN) -> None:
+        """Bring the learner's whole state into ``model``: networks, optimizer, target updates not yet done."""
+        self.wait(model)
+        self._send("state", {"target_updates": self.target_updates})
+        self.target_updates = 0
+        policy_state, optimizer_state, n_updates = self._receive("state", ROUND_TIMEOUT_S)
+        model.policy.load_state_dict(policy_state)
+        model.policy.optimizer.load_state_dict(optimizer_state)
+        model._n_updates = n_updates
+
+    def close(self) -> None:
+        """Stop the process and free the shared memory (the state is not brought back: :meth:`sync` first)."""
+        if self._process.is_alive():
+            try:
+                self._connection.send(("close", {}))
+            except (BrokenPipeError, OSError):
+                pass
+            self._process.join(EXIT_TIMEOUT_S)
+            if self._process.is_alive():
+                self._process.terminate()
+                self._process.join(EXIT_TIMEOUT_S)
+        self._connection.close()
+        del self._slots  # the tensor holds the shared buffer's memory
+        self._shared.close()
+        self._shared.unlink()
+
+
+def _learner_main(
+    connection: Connection,
+    algorithm_class: type[IQN],
+    model_bytes: bytes,
+    device: str,
+    shared_name: str,
+    seed: int | None = None,
+    n_threads: int = 1,
+) -> None:
+    """The learner process: a replica of the model that trains on the rounds it receives."""
+    shared = None
+    slots: th.Tensor | None = None
+    try:
+        th.set_num_threads(n_threads)
+        if seed is not None:
+            set_random_seed(seed)
+        model = algorithm_class.load(io.BytesIO(model_bytes), device=device)
+        model.learner_process = False  # the replica trains itself
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        assert model.replay_buffer is not None
+        arrays = storage_arrays(model.replay_buffer)
+        parameters = _parameters(model)
+        shared = SharedMemory(name=shared_name)
+        n_parameters = sum(p.numel() for p in parameters)
+        slots = th.frombuffer(shared.buf, dtype=th.float32, count=2 * n_parameters).view(2, n_parameters)
+        connection.send(("ready",))
+        while True:
+            kind, request = connection.recv()
+            if kind == "close":
+                break
+            for _ in range(request["target_updates"]):
+                model._update_target_network()
+            if kind == "state":
+                state = (model.policy.state_dict(), model.policy.optimizer.state_dict(), model._n_updates)
+                connection.send(("state", *state))
+                continue
+            delta = request["buffer"]
+            _put(arrays, delta["rows"], delta["values"])
+            model.replay_buffer.pos, model.replay_buffer.full = delta["pos"], delta["full"]
+            model._current_progress_remaining = request["progress_remaining"]
+            model.num_timesteps = request["num_timesteps"]
+            model.train(gradient_steps=request["gradient_steps"], batch_size=request["batch_size"])
+            with th.no_grad():
+                th.cat([p.detach().reshape(-1) for p in parameters], out=slots[request["slot"]])
+            logger = model.logger
+            values, excluded = dict(logger.name_to_value), dict(logger.name_to_excluded)
+            connection.send(("trained", values, excluded, model._n_updates, request["slot"]))
+            logger.name_to_value.clear()
+            logger.name_to_count.clear()
+            logger.name_to_excluded.clear()
+    except (EOFError, KeyboardInterrupt):  # the main process went away or was interrupted
+        pass
+    except BaseException:
+        try:
+            connection.send(("error", traceback.format_exc()))
+        except (BrokenPipeError, OSError):
+            pass
+    finally:
+        if shared is not None:
+            slots = None  # release the view before closing the shared memory
+            shared.close()
+        connection.close()

@@ -1,0 +1,106 @@
+"""IQN / IEQN with ``learner_process=True``: the gradient updates in a second process."""
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import CheckpointCallback
+
+from sb3_guider import MultiRobotReplayBuffer
+from sb3_guider.common.learner_process import _put, _rows_since, _take, storage_arrays
+from sb3_guider.ieqn import IEQN
+from sb3_guider.iqn import IQN
+from tests.cartpole import assert_learns_cartpole
+
+TINY = dict(torso_arch=[16], net_arch=[16])
+SHORT = dict(learning_starts=200, train_freq=4, target_update_interval=100, policy_kwargs=TINY, seed=3, device="cpu")
+
+
+class FailingIQN(IQN):
+    """Fails in the learner process (where updates run locally), not in the main process (where they are handed over)."""
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        if not self._delegate_train(gradient_steps, batch_size):
+            raise ValueError("boom in the learner")
+
+
+def _add(buffer: MultiRobotReplayBuffer, start: int, n_slots: int) -> None:
+    obs = np.arange(start, start + n_slots, dtype=np.float32).reshape(n_slots, 1).repeat(2, axis=1)
+    infos = [{"active": True} for _ in range(n_slots)]
+    buffer.add(obs, obs + 0.5, np.zeros((n_slots, 1)), obs[:, 0], np.zeros(n_slots), infos)
+
+
+def test_buffer_rows_reach_a_replica_across_the_wrap():
+    space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    main, replica = (MultiRobotReplayBuffer(10, space, spaces.Discrete(3), device="cpu") for _ in range(2))
+    assert set(storage_arrays(main)) == {"observations", "next_observations", "actions", "rewards", "dones", "timeouts"}
+    synced = (main.pos, main.full)
+    for start in (0, 4, 8, 12):  # 4 rows each: the buffer wraps during the third add
+        _add(main, start, 4)
+        rows = _rows_since(main, *synced)
+        assert len(rows) == 4
+        _put(storage_arrays(replica), rows, _take(storage_arrays(main), rows))
+        synced = (main.pos, main.full)
+    assert main.full
+    for name, array in storage_arrays(main).items():
+        assert np.array_equal(array, storage_arrays(replica)[name]), name
+    # The newest rows overwrote the oldest: positions 0-5 hold transitions 10-15
+    assert main.observations[:6, 0, 0].tolist() == [10, 11, 12, 13, 14, 15]
+
+
+def test_iqn_learns_cartpole_with_a_learner_process():
+    # The same replay ratio as the one-process test in rounds of 8 updates, so that acting lags by 8 updates, not 32
+    algo_kwargs = {"learner_process": True, "train_freq": 16, "gradient_steps": 8}
+    assert_learns_cartpole(IQN, threshold=400, algo_kwargs=algo_kwargs)
+
+
+def _adam_steps(model: IQN) -> set[int]:
+    return {int(state["step"]) for state in model.policy.optimizer.state.values()}
+
+
+def test_same_seed_same_result_and_the_whole_state_comes_back():
+    models = []
+    for _ in range(2):
+        model = IQN("MlpPolicy", "CartPole-v1", learner_process=True, **SHORT)
+        initial = [p.detach().clone() for p in model.quantile_net.parameters()]
+        model.learn(1200)
+        assert model._learner is None  # stopped with learn()
+        models.append(model)
+    first, second = models
+    for a, b in zip(first.policy.state_dict().values(), second.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b)
+    assert not all(th.equal(a, b) for a, b in zip(initial, first.quantile_net.parameters(), strict=True))
+    # One update per 4 transitions after the warm-up, all of them counted, and the optimizer state of each came back
+    assert first._n_updates == (1200 - 200) // 4
+    assert _adam_steps(first) == {first._n_updates}
+    # The target network was updated by the learner (every 100 transitions), not left at its initial state
+    assert th.equal(first.quantile_net_target.head[0].weight, first.quantile_net.head[0].weight) is False
+    assert not th.equal(first.quantile_net_target.head[0].weight, initial[-4])
+
+    # A second learn() call starts a new learner from where the first stopped
+    first.learn(400, reset_num_timesteps=False)
+    assert first._n_updates == (1600 - 200) // 4 and _adam_steps(first) == {first._n_updates}
+
+
+def test_a_checkpoint_mid_learn_holds_the_learners_state(tmp_path):
+    model = IQN("MlpPolicy", "CartPole-v1", learner_process=True, **SHORT)
+    model.learn(1000, callback=CheckpointCallback(save_freq=600, save_path=str(tmp_path), name_prefix="iqn"))
+    checkpoint = IQN.load(tmp_path / "iqn_600_steps.zip", device="cpu")
+    # At 600 transitions 100 rounds were sent, the last one possibly still running: 99 or 100 updates, all synced
+    assert checkpoint._n_updates in (99, 100)
+    assert _adam_steps(checkpoint) == {checkpoint._n_updates}
+    assert checkpoint.learner_process
+
+
+def test_ieqn_with_a_learner_process():
+    model = IEQN("MlpPolicy", "CartPole-v1", learner_process=True, **SHORT)
+    model.learn(800)
+    assert model._n_updates == (800 - 200) // 4
+    assert _adam_steps(model) == {model._n_updates}
+
+
+def test_a_failure_in_the_learner_is_raised_in_learn():
+    model = FailingIQN("MlpPolicy", "CartPole-v1", learner_process=True, **SHORT)
+    with pytest.raises(RuntimeError, match="boom in the learner"):
+        model.learn(600)
+    assert model._learner is None
