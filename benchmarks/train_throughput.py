@@ -14,6 +14,9 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
 - ``maritime_learn``: transitions (slot steps) per second of ``learn()`` on the Maritime curriculum's first stage
   (21 slots = 7 worlds x 3 robots, the reference replay ratio: one batch-32 update per VecEnv step of 21
   transitions), IQN vs QR-DQN on the same env and settings, after the warm-up.
+- ``IQN_learner_process``: the same IQN with ``learner_process=True`` (updates in a second process, overlapped with
+  acting: two cores), at its steady rate; ``learner_process_start_up_s`` is what each ``learn()`` call spends
+  starting that process (see :func:`learn_rate`).
 - ``cartpole_learn``: env steps per second of ``learn()`` on CartPole-v1 (train_freq 4, batch 32), in two pairings:
   ``small`` (IQN torso [64] + head [64], N = N' = 8, K = 32 vs QR-DQN [64, 64] with 8 quantiles) and ``wide`` (the
   issue's baseline, QR-DQN [256, 256] with 32 quantiles, vs IQN [256] + [256] with N = N' = 8 and with
@@ -120,7 +123,29 @@ def decision_ms(model: IQN, n_robots: int, repeats: int) -> float:
     return _time_ms(lambda: model.predict(observations, deterministic=True), repeats)
 
 
-def maritime_learn_steps_per_s(algo: str, vec_env_steps: int, seed: int) -> float:
+def _timed_learn(model: OffPolicyAlgorithm, timesteps: int) -> float:
+    start = time.perf_counter()
+    model.learn(timesteps, reset_num_timesteps=False)
+    return time.perf_counter() - start
+
+
+def learn_rate(model: OffPolicyAlgorithm, timesteps: int) -> tuple[float, float]:
+    """
+    Timesteps per second of ``learn()`` on a model past its warm-up, and the seconds each call spends starting up.
+
+    Without a learner process: one call of ``timesteps`` (no start-up). With one, every ``learn()`` call starts a
+    learner process (a spawned interpreter that imports torch): the rate is the marginal one between a call of
+    ``timesteps / 4`` and one of ``timesteps``, and the start-up what the short call took beyond that rate.
+    """
+    if not getattr(model, "learner_process", False):
+        return timesteps / _timed_learn(model, timesteps), 0.0
+    short = timesteps // 4
+    short_s = _timed_learn(model, short)
+    rate = (timesteps - short) / (_timed_learn(model, timesteps) - short_s)
+    return rate, short_s - short / rate
+
+
+def maritime_learn_steps_per_s(algo: str, vec_env_steps: int, seed: int) -> tuple[float, float]:
     """Slot steps per second of learn() on the first curriculum stage (21 slots), after 2,100 warm-up transitions."""
     curriculum = paper_curriculum(currents=True, stage_steps=500_000)
     venv = MultiRobotVecEnv("maritime", curriculum=curriculum, n_slots=21, seed=seed)
@@ -128,15 +153,15 @@ def maritime_learn_steps_per_s(algo: str, vec_env_steps: int, seed: int) -> floa
         replay_buffer_class=MultiRobotReplayBuffer, learning_starts=2000, buffer_size=200_000, batch_size=32,
         target_update_interval=10_000, seed=seed, device="cpu",
     )  # fmt: skip
-    if algo == "IQN":
-        model: OffPolicyAlgorithm = IQN("MultiRobotPolicy", venv, train_freq=20, **common)
+    if algo.startswith("IQN"):
+        model: OffPolicyAlgorithm = IQN(
+            "MultiRobotPolicy", venv, train_freq=20, learner_process=algo == "IQN_learner_process", **common
+        )
     else:  # QR-DQN counts train_freq in VecEnv steps: 1 step of 21 transitions, as IQN's 20 transitions rounds to
         kwargs = dict(features_extractor_class=MultiRobotExtractor, net_arch=[156, 156], n_quantiles=N_QUANTILES)
         model = QRDQN("MlpPolicy", venv, train_freq=1, policy_kwargs=kwargs, max_grad_norm=0.5, **common)
     model.learn(2100)
-    start = time.perf_counter()
-    model.learn(vec_env_steps * 21, reset_num_timesteps=False)
-    return vec_env_steps * 21 / (time.perf_counter() - start)
+    return learn_rate(model, vec_env_steps * 21)
 
 
 def cartpole_models(seed: int) -> dict[str, dict[str, Any]]:
@@ -147,6 +172,7 @@ def cartpole_models(seed: int) -> dict[str, dict[str, Any]]:
         "small": {
             "QRDQN": lambda: QRDQN("MlpPolicy", env, policy_kwargs=dict(net_arch=[64, 64], n_quantiles=N_QUANTILES), **common),
             "IQN": lambda: IQN("MlpPolicy", env, policy_kwargs=small, **common),
+            "IQN_learner_process": lambda: IQN("MlpPolicy", env, policy_kwargs=small, learner_process=True, **common),
         },
         "wide": {
             "QRDQN": lambda: QRDQN("MlpPolicy", env, policy_kwargs=dict(net_arch=[256, 256], n_quantiles=32), **common),
@@ -156,11 +182,10 @@ def cartpole_models(seed: int) -> dict[str, dict[str, Any]]:
     }
 
 
-def learn_steps_per_s(make: Any, total_timesteps: int) -> float:
+def learn_steps_per_s(make: Any, total_timesteps: int) -> tuple[float, float]:
     model = make()
-    start = time.perf_counter()
-    model.learn(total_timesteps)
-    return total_timesteps / (time.perf_counter() - start)
+    model.learn(model.learning_starts + 200)  # the warm-up (and a first learner process)
+    return learn_rate(model, total_timesteps)
 
 
 def main() -> None:
@@ -168,7 +193,7 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=200, help="gradient steps timed per batch size")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[32, 64, 256])
     parser.add_argument("--learn-steps", type=int, default=6000, help="CartPole learn() steps per algorithm")
-    parser.add_argument("--maritime-steps", type=int, default=600, help="timed Maritime VecEnv steps per algorithm")
+    parser.add_argument("--maritime-steps", type=int, default=1500, help="timed Maritime VecEnv steps per algorithm")
     parser.add_argument("--repeats", type=int, default=2, help="learn() repetitions (the median is reported)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
@@ -199,15 +224,20 @@ def main() -> None:
     result["gemm_floor_ms"] = {str(b): round(gemm_floor_ms(iqn.quantile_net, b, N_QUANTILES), 3) for b in args.batch_sizes}
     result["decision_ms"] = {str(n): round(decision_ms(iqn, n, 20 * args.updates), 3) for n in (1, 12)}
 
-    maritime_runs: dict[str, list[float]] = {"IQN": [], "QRDQN": []}
+    maritime_runs: dict[str, list[float]] = {"IQN": [], "IQN_learner_process": [], "QRDQN": []}
     cartpole: dict[str, dict[str, list[float]]] = {}
+    start_up_s: list[float] = []
     for _ in range(args.repeats):
         for name in maritime_runs:
-            maritime_runs[name].append(maritime_learn_steps_per_s(name, args.maritime_steps, args.seed))
+            rate, start_up = maritime_learn_steps_per_s(name, args.maritime_steps, args.seed)
+            maritime_runs[name].append(rate)
+            start_up_s += [start_up] if name == "IQN_learner_process" else []
         for pairing, makers in cartpole_models(args.seed).items():
             for name, make in makers.items():
-                cartpole.setdefault(pairing, {}).setdefault(name, []).append(learn_steps_per_s(make, args.learn_steps))
+                rate, _ = learn_steps_per_s(make, args.learn_steps)
+                cartpole.setdefault(pairing, {}).setdefault(name, []).append(rate)
     result["maritime_learn_steps_per_s"] = {name: round(float(np.median(v)), 1) for name, v in maritime_runs.items()}
+    result["learner_process_start_up_s"] = round(float(np.median(start_up_s)), 2)
     maritime = result["maritime_learn_steps_per_s"]
     result["cartpole_learn_steps_per_s"] = {
         pairing: {name: round(float(np.median(v)), 1) for name, v in runs.items()} for pairing, runs in cartpole.items()
@@ -215,7 +245,10 @@ def main() -> None:
     cp = result["cartpole_learn_steps_per_s"]
     result["ratios"] = {
         "maritime_learn_iqn_vs_qrdqn": round(maritime["IQN"] / maritime["QRDQN"], 3),
+        "maritime_learn_iqn_learner_process_vs_qrdqn": round(maritime["IQN_learner_process"] / maritime["QRDQN"], 3),
+        "maritime_learn_iqn_learner_process_vs_iqn": round(maritime["IQN_learner_process"] / maritime["IQN"], 3),
         "cartpole_small_iqn_vs_qrdqn": round(cp["small"]["IQN"] / cp["small"]["QRDQN"], 3),
+        "cartpole_small_iqn_learner_process_vs_qrdqn": round(cp["small"]["IQN_learner_process"] / cp["small"]["QRDQN"], 3),
         "cartpole_wide_iqn_vs_qrdqn": round(cp["wide"]["IQN"] / cp["wide"]["QRDQN"], 3),
         "cartpole_wide_iqn_n32_vs_qrdqn": round(cp["wide"]["IQN_N32"] / cp["wide"]["QRDQN"], 3),
         "cartpole_small_iqn_vs_tianshou_documented": round(cp["small"]["IQN"] / TIANSHOU_IQN_CARTPOLE_STEPS_PER_S, 3),

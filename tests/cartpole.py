@@ -15,8 +15,13 @@ def linear_lr(progress_remaining: float) -> float:
     return 2.3e-3 * progress_remaining
 
 
-def assert_learns_cartpole(algo, threshold: float, algo_kwargs: dict | None = None, **policy_kwargs) -> None:
-    """``algo`` reaches ``threshold`` within :data:`BUDGET` steps (stopping early) and holds it on fresh episodes."""
+def assert_learns_cartpole(
+    algo, threshold: float, algo_kwargs: dict | None = None, final_threshold: float | None = None, **policy_kwargs
+) -> None:
+    """
+    ``algo`` reaches ``threshold`` within :data:`BUDGET` steps (stopping early), and the final model holds
+    ``final_threshold`` (default: ``threshold``) on fresh episodes.
+    """
     threads = th.get_num_threads()
     th.set_num_threads(1)
     try:
@@ -51,6 +56,6 @@ def assert_learns_cartpole(algo, threshold: float, algo_kwargs: dict | None = No
         )
         assert eval_callback.best_mean_reward >= threshold
         assert model.num_timesteps < BUDGET  # stopped early, on reaching the threshold
-        assert final_mean >= threshold  # and holds on fresh episodes
+        assert final_mean >= (threshold if final_threshold is None else final_threshold)  # and holds on fresh episodes
     finally:
         th.set_num_threads(threads)

@@ -17,7 +17,8 @@ network, optimizer, replay buffer) and overlaps them with the collection in the 
   update count), so checkpoints and ``model.save`` hold exactly what one process would have.
 
 Runs are reproducible from a seed: the learner samples with its own generators, seeded from the model's seed and
-``num_timesteps`` when it starts; the main process's generators serve acting only.
+``num_timesteps`` when it starts; the main process's generators serve acting only. The learner keeps its own copy of
+the replay buffer, so the buffer's memory counts twice.
 """
 
 from __future__ import annotations
@@ -100,6 +101,8 @@ class LearnerProcess:
         if buffer is None:
             raise ValueError("the model has no replay buffer")
         self._parameters = _parameters(model)
+        if any(p.dtype != th.float32 for p in self._parameters):
+            raise ValueError("learner_process=True needs float32 network parameters (they travel as float32)")
         self._sizes = [p.numel() for p in self._parameters]
         n_parameters = sum(self._sizes)
         # Two slots, written by alternate rounds: the learner writes one while the main process reads the other
@@ -133,10 +136,6 @@ class LearnerProcess:
         except BaseException:
             self.close()
             raise
-
-    @property
-    def running(self) -> bool:
-        return self._process.is_alive()
 
     def _receive(self, expected: str, timeout: float) -> tuple[Any, ...]:
         try:
@@ -231,6 +230,77 @@ class LearnerProcess:
         self._shared.unlink()
 
 
+class _FlatAdam(th.optim.Adam):
+    """Adam on one flat parameter whose gradient tensor is kept and zeroed in place: the module's gradients view it."""
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for group in self.param_groups:
+            for parameter in group["params"]:
+                parameter.grad.zero_()
+
+
+class _FlatParameters:
+    """
+    Learner side only: the online network's parameters become views of one flat parameter, their gradients views of
+    its gradient, and Adam steps that one tensor. Zeroing, clipping, the Adam update and the copy to shared memory are
+    then one kernel each instead of one per tensor (the same arithmetic). Used when the optimizer is a one-group
+    ``th.optim.Adam`` over exactly the online network's float32 parameters (:meth:`applies`).
+
+    :param model: The learner's replica; its ``policy.optimizer`` is replaced by the flat one
+    """
+
+    def __init__(self, model: IQN) -> None:
+        self.original = model.policy.optimizer
+        self.parameters = _parameters(model)
+        self.slices = []
+        offset = 0
+        for parameter in self.parameters:
+            self.slices.append(slice(offset, offset + parameter.numel()))
+            offset += parameter.numel()
+        self.flat = th.nn.Parameter(th.cat([p.detach().reshape(-1) for p in self.parameters]))  # (n_parameters,)
+        self.flat.grad = th.zeros_like(self.flat)
+        for parameter, part in zip(self.parameters, self.slices, strict=True):
+            parameter.data = self.flat.data[part].view_as(parameter)
+            parameter.grad = self.flat.grad[part].view_as(parameter)
+        group = self.original.param_groups[0]
+        self.optimizer = _FlatAdam([self.flat], **self.original.defaults)
+        self.optimizer.param_groups[0]["lr"] = group["lr"]
+        states = [self.original.state[p] for p in self.parameters if p in self.original.state]
+        if states:  # a resumed run: the moments per parameter, concatenated in the same order
+            flat_state = {"step": states[0]["step"].clone()}
+            for key in states[0]:
+                if key != "step":
+                    flat_state[key] = th.cat([state[key].reshape(-1) for state in states])
+            self.optimizer.state[self.flat] = flat_state
+        model.policy.optimizer = self.optimizer
+
+    @staticmethod
+    def applies(model: IQN) -> bool:
+        optimizer = model.policy.optimizer
+        parameters = _parameters(model)
+        if type(optimizer) is not th.optim.Adam or len(optimizer.param_groups) != 1:
+            return False
+        if [id(p) for p in optimizer.param_groups[0]["params"]] != [id(p) for p in parameters]:
+            return False
+        if any(p.dtype != th.float32 or p.device != parameters[0].device for p in parameters):
+            return False
+        states = [optimizer.state[p] for p in parameters if p in optimizer.state]
+        return not states or (len(states) == len(parameters) and len({int(state["step"]) for state in states}) == 1)
+
+    def optimizer_state_dict(self) -> dict[str, Any]:
+        """The flat optimizer's state in the per-parameter layout of the main process's optimizer."""
+        flat_state = self.optimizer.state.get(self.flat, {})
+        self.original.state.clear()
+        for parameter, part in zip(self.parameters, self.slices, strict=True):
+            if flat_state:
+                self.original.state[parameter] = {
+                    key: value.clone() if key == "step" else value[part].view_as(parameter).clone()
+                    for key, value in flat_state.items()
+                }
+        self.original.param_groups[0]["lr"] = self.optimizer.param_groups[0]["lr"]
+        return self.original.state_dict()
+
+
 def _learner_main(
     connection: Connection,
     algorithm_class: type[IQN],
@@ -256,6 +326,7 @@ def _learner_main(
         shared = SharedMemory(name=shared_name)
         n_parameters = sum(p.numel() for p in parameters)
         slots = th.frombuffer(shared.buf, dtype=th.float32, count=2 * n_parameters).view(2, n_parameters)
+        flat = _FlatParameters(model) if _FlatParameters.applies(model) else None
         connection.send(("ready",))
         while True:
             kind, request = connection.recv()
@@ -264,8 +335,9 @@ def _learner_main(
             for _ in range(request["target_updates"]):
                 model._update_target_network()
             if kind == "state":
-                state = (model.policy.state_dict(), model.policy.optimizer.state_dict(), model._n_updates)
-                connection.send(("state", *state))
+                policy_state = {key: value.clone() for key, value in model.policy.state_dict().items()}  # no views
+                optimizer_state = flat.optimizer_state_dict() if flat else model.policy.optimizer.state_dict()
+                connection.send(("state", policy_state, optimizer_state, model._n_updates))
                 continue
             delta = request["buffer"]
             _put(arrays, delta["rows"], delta["values"])
@@ -274,7 +346,10 @@ def _learner_main(
             model.num_timesteps = request["num_timesteps"]
             model.train(gradient_steps=request["gradient_steps"], batch_size=request["batch_size"])
             with th.no_grad():
-                th.cat([p.detach().reshape(-1) for p in parameters], out=slots[request["slot"]])
+                if flat:
+                    slots[request["slot"]].copy_(flat.flat)
+                else:  # (a copy, not cat(out=...): the parameters may live on another device)
+                    slots[request["slot"]].copy_(th.cat([p.detach().reshape(-1) for p in parameters]))
             logger = model.logger
             values, excluded = dict(logger.name_to_value), dict(logger.name_to_excluded)
             connection.send(("trained", values, excluded, model._n_updates, request["slot"]))

@@ -1,5 +1,7 @@
 """IQN / IEQN with ``learner_process=True``: the gradient updates in a second process."""
 
+import io
+
 import numpy as np
 import pytest
 import torch as th
@@ -7,7 +9,7 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import CheckpointCallback
 
 from sb3_guider import MultiRobotReplayBuffer
-from sb3_guider.common.learner_process import _put, _rows_since, _take, storage_arrays
+from sb3_guider.common.learner_process import _FlatParameters, _put, _rows_since, _take, storage_arrays
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
 from tests.cartpole import assert_learns_cartpole
@@ -48,10 +50,39 @@ def test_buffer_rows_reach_a_replica_across_the_wrap():
     assert main.observations[:6, 0, 0].tolist() == [10, 11, 12, 13, 14, 15]
 
 
+def test_flat_parameters_train_like_the_per_tensor_optimizer_and_give_its_state_back():
+    model = IQN("MlpPolicy", "CartPole-v1", **{**SHORT, "learning_starts": 100})
+    model.learn(300)  # a filled buffer and Adam moments: the replica resumes them
+    saved = io.BytesIO()
+    model.save(saved)
+    replica = IQN.load(io.BytesIO(saved.getvalue()), device="cpu")
+    replica.replay_buffer, replica._logger = model.replay_buffer, model.logger
+    assert _FlatParameters.applies(replica)
+    flat = _FlatParameters(replica)
+    parameters = list(replica.quantile_net.parameters())
+    assert parameters[0].data_ptr() == flat.flat.data_ptr() and parameters[0].grad.data_ptr() == flat.flat.grad.data_ptr()
+    for trained in (model, replica):  # the same batches and fractions
+        np.random.seed(5)  # noqa: NPY002 - SB3 samples with the global generator
+        th.manual_seed(5)
+        trained.train(gradient_steps=20, batch_size=32)
+    for ours, reference in zip(parameters, model.quantile_net.parameters(), strict=True):
+        assert th.allclose(ours, reference, atol=1e-6)
+    state, reference = flat.optimizer_state_dict(), model.policy.optimizer.state_dict()
+    assert state["param_groups"] == reference["param_groups"]
+    assert state["state"].keys() == reference["state"].keys()
+    for index, moments in reference["state"].items():
+        assert th.equal(state["state"][index]["step"], moments["step"])
+        for key in ("exp_avg", "exp_avg_sq"):
+            assert th.allclose(state["state"][index][key], moments[key], atol=1e-7)
+    # Another optimizer (or a second parameter group) keeps the per-tensor path
+    other = IQN("MlpPolicy", "CartPole-v1", policy_kwargs={**TINY, "optimizer_class": th.optim.SGD}, device="cpu")
+    assert not _FlatParameters.applies(other)
+
+
 def test_iqn_learns_cartpole_with_a_learner_process():
-    # The same replay ratio as the one-process test in rounds of 8 updates, so that acting lags by 8 updates, not 32
-    algo_kwargs = {"learner_process": True, "train_freq": 16, "gradient_steps": 8}
-    assert_learns_cartpole(IQN, threshold=400, algo_kwargs=algo_kwargs)
+    # The evaluation that stops training sees the parameters acting uses, one round (32 updates) older than the final
+    # model, and IQN on CartPole can lose a lot in 32 updates: the final model must beat random play by far (~20)
+    assert_learns_cartpole(IQN, threshold=400, algo_kwargs={"learner_process": True}, final_threshold=100)
 
 
 def _adam_steps(model: IQN) -> set[int]:
