@@ -252,6 +252,9 @@ def main() -> None:
         "cartpole_wide_iqn_vs_qrdqn": round(cp["wide"]["IQN"] / cp["wide"]["QRDQN"], 3),
         "cartpole_wide_iqn_n32_vs_qrdqn": round(cp["wide"]["IQN_N32"] / cp["wide"]["QRDQN"], 3),
         "cartpole_small_iqn_vs_tianshou_documented": round(cp["small"]["IQN"] / TIANSHOU_IQN_CARTPOLE_STEPS_PER_S, 3),
+        "cartpole_small_iqn_learner_process_vs_tianshou_documented": round(
+            cp["small"]["IQN_learner_process"] / TIANSHOU_IQN_CARTPOLE_STEPS_PER_S, 3
+        ),
         "decision_reference_documented_vs_iqn": {
             n: round(REFERENCE_DECISION_MS[n] / ms, 3) for n, ms in result["decision_ms"].items()
         },
