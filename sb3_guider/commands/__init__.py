@@ -12,11 +12,12 @@ Each module exposes ``add_<name>_parser(subparsers)``; heavy imports (torch, SB3
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -54,11 +55,18 @@ class StageLog:
     :param path: The file (created on the first :meth:`mark`).
     :param order: Stages in pipeline order: :meth:`start` of one forgets it and every later one. ``None``: units are
         independent and :meth:`start` forgets only the unit itself.
+
+    Several processes may share one file (pieces of a run started side by side): each change is merged into the file
+    as it is on disk, under a lock where the platform has ``fcntl``, so no process drops another's entries.
     """
 
     def __init__(self, path: Path, order: Sequence[str] | None = None) -> None:
         self.path, self.order = path, list(order) if order is not None else None
-        self.entries: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
+
+    @property
+    def entries(self) -> dict[str, Any]:
+        """The entries as they are on disk now (another process may have added some)."""
+        return json.loads(self.path.read_text()) if self.path.exists() else {}
 
     def finished(self, stage: str, digest: str) -> bool:
         """Whether ``stage`` finished with this configuration hash."""
@@ -67,23 +75,44 @@ class StageLog:
 
     def begin(self, stage: str, digest: str) -> None:
         """Record that ``stage`` started with this hash (not finished: a rerun with the same hash resumes it)."""
-        self.entries[stage] = {"hash": digest, "started": time.time()}
-        self._write()
+        self._write({stage: {"hash": digest, "started": time.time()}})
 
     def start(self, stage: str) -> None:
         """Forget ``stage`` (and every later stage of ``order``): a crash mid-stage must not leave them marked finished."""
         names = [stage] if self.order is None else self.order[self.order.index(stage) :]
-        for name in names:
-            self.entries.pop(name, None)
-        self._write()
+        self._write(dict.fromkeys(names))
 
     def mark(self, stage: str, digest: str, config: dict[str, Any], seconds: float, info: dict[str, Any]) -> None:
         """Record a finished stage."""
-        self.entries[stage] = {"hash": digest, "config": config, "seconds": round(seconds, 3), "finished": time.time(), **info}
-        self._write()
+        entry = {"hash": digest, "config": config, "seconds": round(seconds, 3), "finished": time.time(), **info}
+        self._write({stage: entry})
 
-    def _write(self) -> None:
+    def _write(self, changes: dict[str, Any]) -> None:
+        """Apply ``changes`` (``None`` forgets a stage) to the file as it is now."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self.entries, indent=2, default=str))
-        os.replace(tmp, self.path)  # atomic: a crash leaves the old or the new file, never half of one
+        with _locked(self.path.with_suffix(".json.lock")):
+            entries = self.entries
+            for stage, entry in changes.items():
+                if entry is None:
+                    entries.pop(stage, None)
+                else:
+                    entries[stage] = entry
+            tmp = self.path.with_suffix(f".json.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(entries, indent=2, default=str))
+            os.replace(tmp, self.path)  # atomic: a crash leaves the old or the new file, never half of one
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """An exclusive lock on ``path`` across processes (``fcntl.flock``; without ``fcntl``, e.g. on Windows, none)."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
