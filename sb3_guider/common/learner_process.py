@@ -28,7 +28,7 @@ import multiprocessing as mp
 import traceback
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 import torch as th
@@ -140,19 +140,19 @@ class LearnerProcess:
     def _receive(self, expected: str, timeout: float) -> tuple[Any, ...]:
         try:
             if not self._connection.poll(timeout):
-                self.failed = True
-                raise RuntimeError(f"the learner process did not answer within {timeout:.0f} s (waiting for {expected!r})")
+                self._fail(f"the learner process did not answer within {timeout:.0f} s (waiting for {expected!r})")
             message = self._connection.recv()
         except (EOFError, OSError):
-            self.failed = True
-            raise RuntimeError(f"the learner process exited (exit code {self._process.exitcode})") from None
+            self._fail(f"the learner process exited (exit code {self._process.exitcode})")
         if message[0] == "error":
-            self.failed = True
-            raise RuntimeError(f"the learner process failed:\n{message[1]}")
+            self._fail(f"the learner process failed:\n{message[1]}")
         if message[0] != expected:
-            self.failed = True
-            raise RuntimeError(f"the learner process answered {message[0]!r}, expected {expected!r}")
+            self._fail(f"the learner process answered {message[0]!r}, expected {expected!r}")
         return message[1:]
+
+    def _fail(self, reason: str) -> NoReturn:
+        self.failed = True  # its state cannot be brought back any more
+        raise RuntimeError(reason) from None
 
     def _send(self, kind: str, request: dict[str, Any]) -> None:
         try:
