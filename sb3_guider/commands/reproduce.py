@@ -571,6 +571,7 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
             ]
             for name, caption in (
                 ("fig5_metrics.png", "metrics vs robots (Fig. 5 style)"),
+                ("fig8_ablation_tsr.png", "component-wise ablation, TSR vs robots (Fig. 8 style)"),
                 ("fig7_trajectories.png", "trajectories (Fig. 7 style)"),
             ):
                 if (root / "eval" / name).is_file():

@@ -12,6 +12,11 @@ TABLE3_COLUMNS = (
     ("time_ms", "Time (ms) ↓"),
 )
 
+#: The methods of Table 3 and Fig. 5 (labels as ``guider reproduce`` gives them).
+TABLE3_METHODS = ("IAPF", "RVO", "IEQN", "ART-IQN", "Ada-IQN", "GUIDER")
+#: The component-wise ablation of Fig. 8 (TSR against the number of robots, Maritime).
+FIG8_METHODS = ("IQN", "GUIDER (w/o RA)", "GUIDER-Ada", "GUIDER-ART", "GUIDER")
+
 # As printed (RL rows: mean ± SD over 5 seeds), in TABLE3_COLUMNS order.
 _PAPER_ROWS = {
     "maritime": {

@@ -1,4 +1,4 @@
-"""Reports of a run: CSV/JSON files, Markdown tables in the format of the paper's Table 3, Figure-5 and Figure-7
+"""Reports of a run: CSV/JSON files, Markdown tables in the format of the paper's Table 3, Figure-5, -7 and -8
 style plots. Plots use matplotlib's Agg canvas on a ``Figure`` (no pyplot state).
 """
 
@@ -18,6 +18,7 @@ from matplotlib.figure import Figure
 
 from sb3_guider.evaluation.methods import MethodSpec
 from sb3_guider.evaluation.metrics import HIGHER_IS_BETTER, METRICS, PERCENT_METRICS, Summary
+from sb3_guider.evaluation.paper import FIG8_METHODS, TABLE3_METHODS
 from sb3_guider.evaluation.protocol import Protocol
 from sb3_guider.evaluation.results import EvaluationResults
 from sb3_guider.evaluation.runner import make_world, run_episode
@@ -174,7 +175,11 @@ def write_tables(results: EvaluationResults, out: str | os.PathLike[str]) -> dic
 
 
 def plot_metrics_vs_robots(
-    results: EvaluationResults, path: str | os.PathLike[str], metrics: Sequence[str] = ("tsr", "cr", "act")
+    results: EvaluationResults,
+    path: str | os.PathLike[str],
+    metrics: Sequence[str] = ("tsr", "cr", "act"),
+    labels: Sequence[str] | None = None,
+    title: str | None = None,
 ) -> Path:
     """
     Figure-5 style plot: each metric against the number of robots, one line per method (± SD across seeds).
@@ -182,14 +187,20 @@ def plot_metrics_vs_robots(
     :param results: The run.
     :param path: PNG file to write.
     :param metrics: Panels, left to right.
+    :param labels: Methods to draw, in this order (default: all of the run's).
+    :param title: Figure title (default: the protocol's name and world).
     """
+    labels = list(results.labels if labels is None else labels)
+    unknown = sorted(set(labels) - set(results.labels))
+    if unknown or not labels:
+        raise ValueError(f"labels {unknown or labels} are not methods of this run ({results.labels})")
     conditions = sorted(results.protocol.conditions, key=lambda c: c.robots)
     fig = Figure(figsize=(4.2 * len(metrics), 3.6), dpi=120, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(metrics), squeeze=False)[0]
     for ax, metric in zip(axes, metrics, strict=True):
         scale = 100.0 if metric in PERCENT_METRICS else 1.0
-        for label in results.labels:
+        for label in labels:
             summaries = [results.summary(label, c.name)[metric] for c in conditions]
             ax.errorbar(
                 [c.robots for c in conditions],
@@ -204,7 +215,7 @@ def plot_metrics_vs_robots(
         ax.set_ylabel(HEADERS[metric].split(" ")[0] + (" (%)" if metric in PERCENT_METRICS else ""))
         ax.grid(alpha=0.3)
     axes[0].legend()
-    fig.suptitle(f"{results.protocol.name} ({results.protocol.world})")
+    fig.suptitle(title or f"{results.protocol.name} ({results.protocol.world})")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -262,7 +273,9 @@ def write_report(
     trajectories: tuple[str, int] | None = None,
 ) -> dict[str, Path]:
     """
-    Everything under ``out``: tables (:func:`write_tables`), ``fig5_metrics.png`` and, if asked, ``fig7_trajectories.png``.
+    Everything under ``out``: tables (:func:`write_tables`), ``fig5_metrics.png`` (the methods of the paper's Table 3
+    when the run has any of them, else all), ``fig8_ablation_tsr.png`` (TSR of the paper's Fig. 8 ablation, when the
+    run has at least two of its methods) and, if asked, ``fig7_trajectories.png``.
 
     :param results: The run.
     :param out: Directory.
@@ -270,7 +283,13 @@ def write_report(
     """
     paths = write_tables(results, out)
     if results.episodes:
-        paths["fig5"] = plot_metrics_vs_robots(results, Path(out) / "fig5_metrics.png")
+        main = [label for label in TABLE3_METHODS if label in results.labels] or list(results.labels)
+        paths["fig5"] = plot_metrics_vs_robots(results, Path(out) / "fig5_metrics.png", labels=main)
+        ablation = [label for label in FIG8_METHODS if label in results.labels]
+        if len(ablation) >= 2:
+            title = f"{results.protocol.name}: component-wise ablation (Fig. 8 style)"
+            path = Path(out) / "fig8_ablation_tsr.png"
+            paths["fig8"] = plot_metrics_vs_robots(results, path, metrics=("tsr",), labels=ablation, title=title)
     if trajectories is not None:
         first = [next(s for s in results.specs if s.display == label) for label in results.labels]
         paths["fig7"] = plot_trajectories(first, results.protocol, *trajectories, Path(out) / "fig7_trajectories.png")

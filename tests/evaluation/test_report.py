@@ -1,7 +1,9 @@
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from sb3_guider.cli import main
@@ -41,6 +43,33 @@ def test_report_files_and_figures(tmp_path):
     for key in ("fig5", "fig7"):
         image = np.asarray(Image.open(paths[key]))
         assert image.ndim == 3 and image.shape[1] > image.shape[0]  # panels side by side
+    assert "fig8" not in paths  # none of the paper's ablation methods
+
+
+def test_fig5_draws_the_table3_methods_and_fig8_the_ablation(tmp_path, monkeypatch):
+    import sb3_guider.evaluation.report as report
+
+    methods = [
+        MethodSpec("iapf", label="IAPF"),
+        MethodSpec("iapf", {"k_rep": 50.0}, label="IQN"),  # stand-ins under the paper's labels
+        MethodSpec("iapf", {"k_rep": 20.0}, label="GUIDER"),
+        MethodSpec("rvo", label="RVO"),
+    ]
+    results = evaluate(methods, tiny_protocol().with_trials(1), progress=False)
+    drawn = {}
+    plot = report.plot_metrics_vs_robots
+
+    def recording_plot(results, path, **kwargs):
+        drawn[Path(path).name] = (kwargs.get("labels"), kwargs.get("metrics", ("tsr", "cr", "act")))
+        return plot(results, path, **kwargs)
+
+    monkeypatch.setattr(report, "plot_metrics_vs_robots", recording_plot)
+    paths = write_report(results, tmp_path)
+    assert drawn["fig5_metrics.png"] == (["IAPF", "RVO", "GUIDER"], ("tsr", "cr", "act"))  # the paper's order
+    assert drawn["fig8_ablation_tsr.png"] == (["IQN", "GUIDER"], ("tsr",))
+    assert paths["fig8"].is_file() and paths["fig8"].name == "fig8_ablation_tsr.png"
+    with pytest.raises(ValueError, match=r"labels \['ART-IQN'\] are not methods of this run"):
+        plot(results, tmp_path / "x.png", labels=["IAPF", "ART-IQN"])
 
 
 def test_cli_evaluate_writes_everything_and_resumes(tmp_path, capsys):
