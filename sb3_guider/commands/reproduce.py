@@ -497,7 +497,7 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
     :return: The content of ``report.json``.
     """
     from sb3_guider.commands.distill import format_summary
-    from sb3_guider.evaluation.curves import curves_summary, plot_learning_curves
+    from sb3_guider.evaluation.curves import curves_summary, plot_learning_curves, stage_starts
     from sb3_guider.evaluation.paper import paper_table3_markdown
 
     figures = out / "figures"
@@ -533,11 +533,13 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
         if groups:
             section["training"] = curves_summary(groups)
             try:
-                figure = plot_learning_curves(groups, figures / f"{env}_fig4_training.png", title=f"{env}: training")
+                starts = stage_starts(next(iter(groups.values()))[0])
+                figure = figures / f"{env}_fig4_training.png"
+                plot_learning_curves(groups, figure, stage_starts=starts, title=f"{env}: training")
                 lines += [f"![training curves]({_relative(figure, out)})", ""]
             except ValueError as error:  # a curve too short to plot: the table still says what there is
                 lines += [f"(no figure: {error})", ""]
-            lines += [_curves_table(section["training"]), ""]
+            lines += [_curves_table(section["training"]), "", _stage_ends_table(section["training"]), ""]
         else:
             lines += ["(train stage not run)", ""]
 
@@ -599,6 +601,30 @@ def _all_conditions(table: str) -> str:
     body = table[start + len("## All conditions") :]
     end = body.find("\n## ")
     return "\n".join([caption, "", (body if end < 0 else body[:end]).strip()]).strip()
+
+
+def _stage_ends_table(summary: dict[str, Any]) -> str:
+    def cell(entry: dict[str, Any], percent: bool = False, decimals: int = 1) -> str:
+        scale, unit = (100.0, " %") if percent else (1.0, "")
+        return f"{scale * entry['mean']:.{decimals}f} ± {scale * entry['std']:.{decimals}f}{unit}"
+
+    lines = [
+        "| Run | end of stage | success rate | collision rate | mean reward | cumulative successes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, entry in summary.items():
+        for stage, values in entry["stages"].items():
+            cells = [
+                cell(values["success_rate"], percent=True),
+                cell(values["collision_rate"], percent=True),
+                cell(values["mean_reward"]),
+                cell(values["successes"], decimals=0),
+            ]
+            lines.append(f"| {label} | {int(stage) + 1} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("At the end of each curriculum stage: the mean of the stage's last 10 curve rows (the last row for the")
+    lines.append("cumulative successes) of each seed, then mean ± SD over the seeds.")
+    return "\n".join(lines)
 
 
 def _curves_table(summary: dict[str, Any]) -> str:

@@ -103,6 +103,45 @@ def final_values(paths: Sequence[str | os.PathLike[str]], metric: str, last_rows
     return out
 
 
+def stage_end_values(paths: Sequence[str | os.PathLike[str]], metric: str, last_rows: int = 10) -> dict[int, list[float]]:
+    """
+    Per curriculum stage, per run: :func:`final_values` of the stage's own rows (the rows whose ``stage`` column is
+    that stage), so the state of training when each stage ends.
+
+    :param paths: ``curve.csv`` files, one per seed.
+    :param metric: A key of :data:`CURVE_METRICS`.
+    :param last_rows: Rows averaged at the end of each stage (the last row for the cumulative ``successes``).
+    :return: Stage -> one value per run (NaN for a run that has not reached the stage), stages in order.
+    """
+    if metric not in CURVE_METRICS:
+        raise ValueError(f"unknown curve metric {metric!r}; choose from {sorted(CURVE_METRICS)}")
+    per_run = []
+    for path in paths:
+        stages: dict[int, list[float]] = {}
+        for row in read_curve(path):
+            stages.setdefault(int(row["stage"]), []).append(row[metric])
+        per_run.append(stages)
+    out: dict[int, list[float]] = {}
+    for stage in sorted({stage for stages in per_run for stage in stages}):
+        values = []
+        for stages in per_run:
+            column = stages.get(stage, [])
+            tail = [v for v in (column[-1:] if metric == "successes" else column[-last_rows:]) if np.isfinite(v)]
+            values.append(float(np.mean(tail)) if tail else float("nan"))
+        out[stage] = values
+    return out
+
+
+def stage_starts(path: str | os.PathLike[str]) -> list[int]:
+    """Joint world steps of the first row of each curriculum stage of one ``curve.csv`` (for the dashed lines)."""
+    starts, previous = [], None
+    for row in read_curve(path):
+        if row["stage"] != previous:
+            starts.append(int(row["joint_steps"]))
+            previous = row["stage"]
+    return starts
+
+
 def plot_learning_curves(
     groups: Mapping[str, Sequence[str | os.PathLike[str]]],
     path: str | os.PathLike[str],
@@ -163,17 +202,29 @@ def curves_summary(
     eval_groups: Mapping[str, Sequence[str | os.PathLike[str]]] | None = None,
 ) -> dict[str, Any]:
     """
-    Per group: final mean reward, success and collision rate, cumulative successes (mean, SD and per seed) and, for
-    the groups in ``eval_groups``, the final evaluation metrics (mean of the last 10 evaluations of each run).
+    Per group: final mean reward, success and collision rate, cumulative successes (mean, SD and per seed), the same
+    at the end of every curriculum stage (``"stages"``: stage -> metric -> statistics, see :func:`stage_end_values`)
+    and, for the groups in ``eval_groups``, the final evaluation metrics (mean of the last 10 evaluations of each run).
     """
+    curve_metrics = ("mean_reward", "success_rate", "collision_rate", "successes")
     summary: dict[str, Any] = {}
     for label, paths in groups.items():
-        entry = {}
-        sources = [(metric, paths) for metric in ("mean_reward", "success_rate", "collision_rate", "successes")]
+        entry: dict[str, Any] = {}
+        sources = [(metric, paths) for metric in curve_metrics]
         if eval_groups and eval_groups.get(label):
             sources += [(metric, eval_groups[label]) for metric in EVAL_METRICS]
         for metric, files in sources:
-            values = final_values(files, metric)
-            entry[metric] = {"mean": float(np.nanmean(values)), "std": float(np.nanstd(values)), "runs": values}
-        summary[label] = {"n_runs": len(paths), **entry}
+            entry[metric] = _statistics(final_values(files, metric))
+        stages: dict[int, dict[str, Any]] = {}
+        for metric in curve_metrics:
+            for stage, values in stage_end_values(paths, metric).items():
+                stages.setdefault(stage, {})[metric] = _statistics(values)
+        summary[label] = {"n_runs": len(paths), **entry, "stages": stages}
     return summary
+
+
+def _statistics(values: list[float]) -> dict[str, Any]:
+    """Mean and SD over runs (runs without a value, NaN, left out), and the values."""
+    finite = [v for v in values if np.isfinite(v)]
+    mean, std = (float(np.mean(finite)), float(np.std(finite))) if finite else (float("nan"), float("nan"))
+    return {"mean": mean, "std": std, "runs": values}

@@ -72,6 +72,8 @@ def test_reproduce_runs_every_stage_then_skips_and_reruns_only_what_changed(tmp_
     assert (out / "figures" / "maritime_fig4_training.png").is_file()
     data = json.loads((out / "report.json").read_text())
     assert set(data["maritime"]["training"]) == {"PGM-IQN"}
+    stages = data["maritime"]["training"]["PGM-IQN"]["stages"]  # the curriculum's stages, each in the table
+    assert len(stages) >= 2 and all(f"| PGM-IQN | {int(stage) + 1} | " in report for stage in stages)
     assert data["versions"]["torch"] == th.__version__
     comparison = json.loads((out / "maritime" / "evolve" / "comparison.json").read_text())
     assert {"evolved", "ada", "alpha=0.25", "alpha=0.5", "alpha=1.0"} == set(comparison["fitness_same_scenarios"])

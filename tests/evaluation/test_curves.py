@@ -7,7 +7,14 @@ import pytest
 
 from sb3_guider.common.callbacks import CURVE_COLUMNS
 from sb3_guider.evaluation import EVAL_COLUMNS
-from sb3_guider.evaluation.curves import curve_statistics, curves_summary, final_values, plot_learning_curves
+from sb3_guider.evaluation.curves import (
+    curve_statistics,
+    curves_summary,
+    final_values,
+    plot_learning_curves,
+    stage_end_values,
+    stage_starts,
+)
 
 
 def write_csv(path, columns, rows):
@@ -50,6 +57,31 @@ def test_windows_without_episodes_carry_the_last_value(tmp_path):
     np.testing.assert_allclose(stats["mean"], [3, 3, 3, 5])
     assert final_values([a], "mean_reward", last_rows=2) == [5.0]  # the NaN row is skipped
     assert final_values([a], "successes") == [2.0]  # cumulative: the last row
+
+
+def staged_curve(path, stages, rates, successes):
+    rows = [
+        {"num_timesteps": 10 * i, "joint_steps": 100 * i, "stage": st, "success_rate": "" if r is None else r, "successes": n}
+        for i, (st, r, n) in enumerate(zip(stages, rates, successes, strict=True))
+    ]
+    return write_csv(path, CURVE_COLUMNS, rows)
+
+
+def test_values_at_the_end_of_each_stage(tmp_path):
+    a = staged_curve(tmp_path / "a.csv", [0, 0, 0, 1, 1, 2], [0.1, 0.3, 0.5, 0.6, None, 0.9], [1, 2, 4, 7, 9, 14])
+    b = staged_curve(tmp_path / "b.csv", [0, 0, 1, 1], [0.2, 0.4, 0.8, 1.0], [0, 3, 5, 8])  # stopped in stage 2
+    assert stage_starts(a) == [0, 300, 500]
+    rates = stage_end_values([a, b], "success_rate", last_rows=2)
+    assert list(rates) == [0, 1, 2]
+    assert rates[0] == pytest.approx([0.4, 0.3]) and rates[1] == pytest.approx([0.6, 0.9])  # the NaN row is skipped
+    assert rates[2][0] == pytest.approx(0.9) and np.isnan(rates[2][1])
+    successes = stage_end_values([a, b], "successes")
+    assert successes[0] == [4.0, 3.0] and successes[1] == [9.0, 8.0] and successes[2][0] == 14.0
+    stages = curves_summary({"IQN": [a, b]})["IQN"]["stages"]
+    assert stages[1]["successes"]["mean"] == pytest.approx(8.5) and stages[1]["successes"]["std"] == pytest.approx(0.5)
+    assert stages[2]["successes"]["mean"] == 14.0  # over the runs that reached the stage
+    with pytest.raises(ValueError, match="unknown curve metric 'eval_tsr'"):
+        stage_end_values([a], "eval_tsr")
 
 
 def test_evaluation_curves_plot_and_summary(tmp_path):
