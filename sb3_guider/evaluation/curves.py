@@ -183,7 +183,7 @@ def plot_learning_curves(
             if start > 0:
                 ax.axvline(start, color="grey", linestyle="--", linewidth=0.8)
         ax.set_xlabel("joint world steps")
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if abs(x) >= 1000 else f"{x:g}"))
+        ax.xaxis.set_major_formatter(FuncFormatter(_steps_label))
         ax.set_ylabel(EVAL_METRICS[metric][1] if metric in EVAL_METRICS else CURVE_METRICS[metric])
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
@@ -195,6 +195,13 @@ def plot_learning_curves(
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def _steps_label(x: float, _: Any = None) -> str:
+    """Axis label of a step count: 800k, 1.2M."""
+    if abs(x) >= 1_000_000:
+        return f"{x / 1_000_000:g}M"
+    return f"{x / 1000:g}k" if abs(x) >= 1000 else f"{x:g}"
 
 
 def curves_summary(

@@ -8,6 +8,7 @@ import pytest
 from sb3_guider.common.callbacks import CURVE_COLUMNS
 from sb3_guider.evaluation import EVAL_COLUMNS
 from sb3_guider.evaluation.curves import (
+    _steps_label,
     curve_statistics,
     curves_summary,
     final_values,
@@ -111,3 +112,7 @@ def test_bad_requests_name_the_problem(tmp_path):
     short = curve(tmp_path / "s.csv", [1.0], [0])
     with pytest.raises(ValueError, match="fewer than two rows"):
         curve_statistics([short], "successes")
+
+
+def test_step_axis_labels():
+    assert [_steps_label(x) for x in (0, 500, 200_000, 1_000_000, 1_200_000)] == ["0", "500", "200k", "1M", "1.2M"]
