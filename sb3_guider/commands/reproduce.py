@@ -18,8 +18,10 @@ Resuming: ``OUT/stages.json`` records every unit with the hash of its command an
 checkpoints, evolved function). A rerun skips finished units whose hash is unchanged; a unit that was interrupted
 resumes from its own checkpoints (training checkpoints, the evolution's per-generation log, the evaluation's
 ``results.jsonl``); a unit whose configuration changed is rerun after its old folder is moved aside to
-``<folder>.stale-<n>`` (nothing is deleted). A long ``paper`` run goes in pieces: ``--stages train --seeds 0 1``,
-then ``--seeds 2 3 4``, then ``--stages evolve evaluate report``.
+``<folder>.stale-<n>`` (nothing is deleted); a changed evaluation starts from the old one's finished units (each
+keyed by its method, the content of its checkpoint and program, condition and seeds), so evaluating more seeds
+plays only the new ones. A long ``paper`` run goes in pieces: ``--stages train --seeds 0 1``, then ``--seeds 2 3 4``,
+then ``--stages evolve evaluate report``.
 
 Presets (``--preset``): ``quick`` (minutes on a laptop; what ``make demo`` runs), ``paper`` (the paper's settings:
 3 x 0.5 M joint world steps, 5 seeds, 100 trials per condition, a 10 x 10 evolution; hours), or the path of a YAML
@@ -33,6 +35,7 @@ import json
 import os
 import platform
 import shlex
+import shutil
 import subprocess
 import time
 from collections.abc import Callable, Sequence
@@ -383,7 +386,16 @@ def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
         raise ValueError(f"{unit.key} {status}: run the stages before it first (see --dry-run)")
     previous = log.entries.get(unit.key, {}).get("hash")
     if previous is not None and previous != digest and unit.folder is not None and unit.folder.exists():
-        print(f"{prefix}: configuration changed, old results moved to {_move_aside(unit.folder)}", flush=True)
+        stale = _move_aside(unit.folder)
+        print(f"{prefix}: configuration changed, old results moved to {stale}", flush=True)
+        from sb3_guider.evaluation.runner import RESULTS_FILE
+
+        if unit.stage == "evaluate" and (stale / RESULTS_FILE).is_file():
+            # Units are keyed by everything that determines their episodes (checkpoint contents included), so the
+            # ones this evaluation shares with the old one (e.g. the seeds evaluated before) are not played again.
+            unit.folder.mkdir(parents=True)
+            shutil.copyfile(stale / RESULTS_FILE, unit.folder / RESULTS_FILE)
+            print(f"{prefix}: the old evaluation's finished units are offered for reuse", flush=True)
     print(f"{prefix}: {status} ...", flush=True)
     if unit.argv is not None:
         print(f"  $ guider {shlex.join(unit.argv + unit.run_flags)}", flush=True)

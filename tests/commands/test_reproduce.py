@@ -88,6 +88,10 @@ def test_reproduce_runs_every_stage_then_skips_and_reruns_only_what_changed(tmp_
     code, stdout, _ = _reproduce(changed, out, capsys, "--stages", "evaluate")
     assert code == 0 and "configuration changed" in stdout
     assert (out / "maritime" / "eval.stale-1" / "table.md").is_file() and (out / "maritime" / "eval" / "table.md").is_file()
+    # the old evaluation's finished units are offered to the new one (units it shares are not played again)
+    assert "offered for reuse" in stdout
+    old_units = (out / "maritime" / "eval.stale-1" / "results.jsonl").read_text().splitlines()
+    assert (out / "maritime" / "eval" / "results.jsonl").read_text().splitlines()[: len(old_units)] == old_units
     log = json.loads((out / "stages.json").read_text())
     assert all("finished" in entry for entry in log.values())
 

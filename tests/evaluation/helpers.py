@@ -53,3 +53,8 @@ def counting_iapf(**kwargs):
 
     CALLS.append(dict(kwargs))
     return IAPFController(**kwargs)
+
+
+def noted_iapf(notes: str, **kwargs):
+    """IAPF with a file argument (stands for a checkpoint: the resume key must follow its content)."""
+    return counting_iapf(**kwargs)

@@ -1,4 +1,5 @@
 import dataclasses
+import hashlib
 import json
 
 import pytest
@@ -14,10 +15,12 @@ from sb3_guider.evaluation import (
     work_units,
 )
 from sb3_guider.evaluation.metrics import DETERMINISTIC_METRICS
+from sb3_guider.evaluation.runner import file_fingerprints
 from tests.evaluation import helpers
 from tests.evaluation.helpers import tiny_protocol
 
 register_method("counting_iapf", helpers.counting_iapf, overwrite=True)
+register_method("noted_iapf", helpers.noted_iapf, overwrite=True)
 
 
 def without_timing(results):
@@ -70,6 +73,30 @@ def test_resume_after_an_interrupted_run_repeats_no_work(tmp_path):
     clean = evaluate([spec], protocol, out=tmp_path / "clean", chunk_size=2, progress=False)
     assert without_timing(resumed) == without_timing(clean) == without_timing(again)
     assert markdown_table(resumed, metrics=DETERMINISTIC_METRICS) == markdown_table(clean, metrics=DETERMINISTIC_METRICS)
+
+
+def test_units_follow_the_content_of_the_files_a_method_reads(tmp_path):
+    notes = tmp_path / "checkpoint.txt"
+    notes.write_text("first training")
+    spec = MethodSpec("noted_iapf", {"notes": str(notes)}, label="IAPF")
+    other = MethodSpec("counting_iapf", label="plain")
+    out = tmp_path / "eval"
+    protocol = tiny_protocol()
+    helpers.CALLS.clear()
+    evaluate([spec], protocol, out=out, chunk_size=3, progress=False)
+    assert len(helpers.CALLS) == 2  # one unit per condition
+    assert file_fingerprints(spec) == {"notes": hashlib.sha256(b"first training").hexdigest()}
+    assert file_fingerprints(other) == {}
+
+    helpers.CALLS.clear()  # a run with one more method plays only the new one's units
+    evaluate([spec, other], protocol, out=out, chunk_size=3, progress=False)
+    assert helpers.CALLS == [{}, {}]
+
+    notes.write_text("retrained")  # same path, new content: evaluated again
+    helpers.CALLS.clear()
+    results = evaluate([spec, other], protocol, out=out, chunk_size=3, progress=False)
+    assert len(helpers.CALLS) == 2 and results.complete
+    assert file_fingerprints(spec) == {"notes": hashlib.sha256(b"retrained").hexdigest()}
 
 
 def test_seeds_of_one_label_give_mean_and_sd(tmp_path):
