@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 from sb3_guider.evaluation.methods import MethodSpec
@@ -56,7 +57,21 @@ class EvaluationResults:
         :param spec: The instance.
         :param condition: A condition name, or ``None`` for the whole protocol.
         """
-        return [e for e in self.episodes if e.method == spec.key and (condition is None or e.condition == condition)]
+        return list(self._episodes_by_instance.get((spec.key, condition), ()))
+
+    @cached_property
+    def _episodes_by_instance(self) -> dict[tuple[str, str | None], list[EpisodeRecord]]:
+        # (method key, condition or None for all) -> episodes in canonical order: tables and figures ask for the same
+        # slices hundreds of times, and a scan of every episode each time grows with methods x seeds x trials
+        index: dict[tuple[str, str | None], list[EpisodeRecord]] = {}
+        for episode in self.episodes:
+            index.setdefault((episode.method, episode.condition), []).append(episode)
+            index.setdefault((episode.method, None), []).append(episode)
+        return index
+
+    @cached_property
+    def _metrics_by_instance(self) -> dict[tuple[str, str | None], dict[str, float]]:
+        return {}  # filled by metrics(); the episodes never change
 
     def metrics(self, spec: MethodSpec, condition: str | None = None) -> dict[str, float]:
         """
@@ -65,7 +80,10 @@ class EvaluationResults:
         :param spec: The instance.
         :param condition: A condition name, or ``None``: pooled over every episode of the protocol.
         """
-        return condition_metrics(self.episodes_of(spec, condition))
+        key = (spec.key, condition)
+        if key not in self._metrics_by_instance:
+            self._metrics_by_instance[key] = condition_metrics(self.episodes_of(spec, condition))
+        return dict(self._metrics_by_instance[key])
 
     def summary(self, label: str, condition: str | None = None) -> dict[str, Summary]:
         """
@@ -75,7 +93,9 @@ class EvaluationResults:
         :param condition: A condition name, or ``None`` for the whole protocol.
         """
         per_instance = [
-            self.metrics(s, condition) for s in self.specs if s.display == label and self.episodes_of(s, condition)
+            self.metrics(s, condition)
+            for s in self.specs
+            if s.display == label and (s.key, condition) in self._episodes_by_instance
         ]
         return {m: summarise(values[m] for values in per_instance) for m in METRICS}
 
