@@ -369,6 +369,19 @@ def _move_aside(folder: Path) -> Path:
     return target
 
 
+def _offer_finished_units(stale: Path, folder: Path) -> bool:
+    """Start a changed evaluation from the old one's ``results.jsonl``; whether there was one."""
+    from sb3_guider.evaluation.runner import RESULTS_FILE
+
+    if not (stale / RESULTS_FILE).is_file():
+        return False
+    # Units are keyed by everything that determines their episodes (checkpoint contents included), so the ones this
+    # evaluation shares with the old one (e.g. the seeds evaluated before) are not played again.
+    folder.mkdir(parents=True)
+    shutil.copyfile(stale / RESULTS_FILE, folder / RESULTS_FILE)
+    return True
+
+
 def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
     """
     Run one unit unless it is finished; return what happened (``"skipped"``, ``"ran"``).
@@ -388,13 +401,7 @@ def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
     if previous is not None and previous != digest and unit.folder is not None and unit.folder.exists():
         stale = _move_aside(unit.folder)
         print(f"{prefix}: configuration changed, old results moved to {stale}", flush=True)
-        from sb3_guider.evaluation.runner import RESULTS_FILE
-
-        if unit.stage == "evaluate" and (stale / RESULTS_FILE).is_file():
-            # Units are keyed by everything that determines their episodes (checkpoint contents included), so the
-            # ones this evaluation shares with the old one (e.g. the seeds evaluated before) are not played again.
-            unit.folder.mkdir(parents=True)
-            shutil.copyfile(stale / RESULTS_FILE, unit.folder / RESULTS_FILE)
+        if unit.stage == "evaluate" and _offer_finished_units(stale, unit.folder):
             print(f"{prefix}: the old evaluation's finished units are offered for reuse", flush=True)
     print(f"{prefix}: {status} ...", flush=True)
     if unit.argv is not None:
