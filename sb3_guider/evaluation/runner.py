@@ -33,6 +33,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from guider_envs import BatchedWorld, Scenario, ScenarioError
+from sb3_guider.commands import file_digest
 from sb3_guider.evaluation.methods import MethodFactory, MethodSpec, Predictor, as_spec, method_factory
 from sb3_guider.evaluation.metrics import EpisodeRecord
 from sb3_guider.evaluation.protocol import Condition, Protocol, load_protocol
@@ -80,12 +81,13 @@ class WorkUnit:
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
 
 
-_DIGESTS: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha256: each file read once per process
+_DIGESTS: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> digest: each file read once per process
 
 
 def file_fingerprints(spec: MethodSpec) -> dict[str, str]:
     """
-    SHA-256 of the content of every file a spec's arguments name (a string argument that is the path of a file).
+    Digest (:func:`~sb3_guider.commands.file_digest`) of the content of every file a spec's arguments name (a string
+    argument that is the path of a file).
 
     :param spec: The method.
     :return: Argument name -> digest, for the arguments that name files.
@@ -97,7 +99,7 @@ def file_fingerprints(spec: MethodSpec) -> dict[str, str]:
         status = os.stat(value)
         cache_key = (os.path.abspath(value), status.st_size, status.st_mtime_ns)
         if cache_key not in _DIGESTS:
-            _DIGESTS[cache_key] = hashlib.sha256(Path(value).read_bytes()).hexdigest()
+            _DIGESTS[cache_key] = file_digest(value)
         fingerprints[name] = _DIGESTS[cache_key]
     return fingerprints
 

@@ -85,7 +85,7 @@ def test_units_follow_the_content_of_the_files_a_method_reads(tmp_path):
     helpers.CALLS.clear()
     evaluate([spec], protocol, out=out, chunk_size=3, progress=False)
     assert len(helpers.CALLS) == 2  # one unit per condition
-    assert file_fingerprints(spec) == {"notes": hashlib.sha256(b"first training").hexdigest()}
+    assert file_fingerprints(spec) == {"notes": hashlib.sha1(b"first training").hexdigest()}
     assert file_fingerprints(other) == {}
 
     helpers.CALLS.clear()  # a run with one more method plays only the new one's units
@@ -96,7 +96,7 @@ def test_units_follow_the_content_of_the_files_a_method_reads(tmp_path):
     helpers.CALLS.clear()
     results = evaluate([spec, other], protocol, out=out, chunk_size=3, progress=False)
     assert len(helpers.CALLS) == 2 and results.complete
-    assert file_fingerprints(spec) == {"notes": hashlib.sha256(b"retrained").hexdigest()}
+    assert file_fingerprints(spec) == {"notes": hashlib.sha1(b"retrained").hexdigest()}
 
 
 def test_seeds_of_one_label_give_mean_and_sd(tmp_path):
