@@ -21,7 +21,8 @@ resumes from its own checkpoints (training checkpoints, the evolution's per-gene
 ``<folder>.stale-<n>`` (nothing is deleted); a changed evaluation starts from the old one's finished units (each
 keyed by its method, the content of its checkpoint and program, condition and seeds), so evaluating more seeds
 plays only the new ones. A long ``paper`` run goes in pieces: ``--stages train --seeds 0 1``, then ``--seeds 2 3 4``,
-then ``--stages evolve evaluate report``.
+then ``--stages evolve evaluate report``. ``--jobs N`` runs up to N training units at once, each in its own process
+(output in ``OUT/logs/``).
 
 Presets (``--preset``): ``quick`` (minutes on a laptop; what ``make demo`` runs), ``paper`` (the paper's settings:
 3 x 0.5 M joint world steps, 5 seeds, 100 trials per condition, a 10 x 10 evolution; hours), or the path of a YAML
@@ -31,14 +32,19 @@ file of the same form (``zoo_configs/reproduce/*.yml``). Relative paths inside a
 from __future__ import annotations
 
 import argparse
+import contextlib
+import itertools
 import json
+import multiprocessing
 import os
 import platform
 import shlex
 import shutil
 import subprocess
 import time
+import traceback
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -94,6 +100,13 @@ def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="train with the gradient updates in a second process (guider train --learner-process; not part of the "
         "units' hashes)",
+    )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="training units run side by side, each in its own process on one thread (output in OUT/logs/); "
+        "the other stages run one unit at a time",
     )
     parser.add_argument("--dry-run", action="store_true", help="print the plan (units, status, commands) and exit")
     parser.set_defaults(func=reproduce_main)
@@ -382,19 +395,17 @@ def _offer_finished_units(stale: Path, folder: Path) -> bool:
     return True
 
 
-def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
+def _begin(unit: Unit, log: StageLog, prefix: str) -> str | None:
     """
-    Run one unit unless it is finished; return what happened (``"skipped"``, ``"ran"``).
+    Everything before a unit's work: skip it when finished, move a changed one's old results aside, record the start.
 
-    :raises ValueError: When an input is missing (an earlier stage has not run) or the sub-command fails.
+    :return: The unit's digest, or ``None`` when it is finished (skipped).
+    :raises ValueError: When an input is missing (an earlier stage has not run).
     """
-    from sb3_guider.cli import build_parser
-
     status, digest = _status(unit, log)
-    prefix = f"[reproduce {index}/{total}] {unit.key}"
     if status == "done":
         print(f"{prefix}: done, skipped", flush=True)
-        return "skipped"
+        return None
     if digest is None:
         raise ValueError(f"{unit.key} {status}: run the stages before it first (see --dry-run)")
     previous = log.entries.get(unit.key, {}).get("hash")
@@ -407,11 +418,41 @@ def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
     if unit.argv is not None:
         print(f"  $ guider {shlex.join(unit.argv + unit.run_flags)}", flush=True)
     log.begin(unit.key, digest)
+    return digest
+
+
+def _run_command(argv: list[str], log_file: str | None = None) -> int:
+    """Run one ``guider`` sub-command in this process (output to ``log_file`` when given); its exit status."""
+    from sb3_guider.cli import build_parser
+
+    with contextlib.ExitStack() as stack:
+        if log_file is not None:
+            handle = stack.enter_context(open(log_file, "a"))
+            stack.enter_context(contextlib.redirect_stdout(handle))
+            stack.enter_context(contextlib.redirect_stderr(handle))
+        try:
+            args = build_parser().parse_args(argv)
+            return int(args.func(args))
+        except BaseException:
+            if log_file is not None:
+                traceback.print_exc()  # into the log; the caller gets the exception
+            raise
+
+
+def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
+    """
+    Run one unit unless it is finished; return what happened (``"skipped"``, ``"ran"``).
+
+    :raises ValueError: When an input is missing (an earlier stage has not run) or the sub-command fails.
+    """
+    prefix = f"[reproduce {index}/{total}] {unit.key}"
+    digest = _begin(unit, log, prefix)
+    if digest is None:
+        return "skipped"
     start = time.perf_counter()
     info: dict[str, Any] = {}
     if unit.argv is not None:
-        args = build_parser().parse_args(unit.argv + unit.run_flags)
-        code = int(args.func(args))
+        code = _run_command(unit.argv + unit.run_flags)
         if code != 0:
             raise ValueError(f"{unit.key}: `guider {unit.argv[0]}` exited with status {code}")
     if unit.action is not None:
@@ -420,6 +461,64 @@ def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
     log.mark(unit.key, digest, {"argv": unit.argv}, seconds, info)
     print(f"{prefix}: finished in {seconds:.1f} s", flush=True)
     return "ran"
+
+
+def run_units_side_by_side(units: Sequence[Unit], log: StageLog, first: int, total: int, jobs: int, logs: Path) -> list[str]:
+    """
+    Run independent command units (training runs) in up to ``jobs`` spawned processes at once, each with its output
+    in ``logs/<key>.log``; what happened to each (``"skipped"``, ``"ran"``), in order. Every run is seeded and
+    single-threaded, so it computes what it would alone.
+
+    :param units: Units with a command and no in-process action.
+    :param first: Index of the first unit in the plan (for the progress lines).
+    :raises ValueError: When a command fails (after the ones already running have finished; the rest do not start).
+    """
+    outcomes = ["skipped"] * len(units)
+    logs.mkdir(parents=True, exist_ok=True)
+    context = multiprocessing.get_context("spawn")
+    failures: list[str] = []
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+        running: dict[Future[int], tuple[int, str, float, Path]] = {}
+        pending = list(enumerate(units))
+        while pending or running:
+            while pending and len(running) < jobs and not failures:
+                position, unit = pending.pop(0)
+                prefix = f"[reproduce {first + position}/{total}] {unit.key}"
+                digest = _begin(unit, log, prefix)
+                if digest is None:
+                    continue
+                argv = [*(unit.argv or []), *unit.run_flags]
+                output = logs / f"{unit.key.replace('/', '_')}.log"
+                print(f"{prefix}: running, output in {output}", flush=True)
+                print(f"  $ guider {shlex.join(argv)}", flush=True)
+                running[pool.submit(_run_command, argv, str(output))] = (position, digest, time.perf_counter(), output)
+            if not running:
+                break
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                position, digest, start, output = running.pop(future)
+                unit = units[position]
+                prefix = f"[reproduce {first + position}/{total}] {unit.key}"
+                try:
+                    code = future.result()
+                except Exception as error:  # the command raised: its traceback is in the log
+                    failures.append(f"{unit.key}: {type(error).__name__}: {error} (traceback in {output})")
+                    continue
+                if code != 0:
+                    failures.append(f"{unit.key}: the command exited with status {code} (see {output})")
+                    continue
+                seconds = time.perf_counter() - start
+                log.mark(unit.key, digest, {"argv": unit.argv}, seconds, {})
+                outcomes[position] = "ran"
+                print(f"{prefix}: finished in {seconds:.1f} s", flush=True)
+    if failures:
+        raise ValueError("; ".join(failures))
+    return outcomes
+
+
+def _runs_side_by_side(unit: Unit) -> bool:
+    # Training units only: independent of each other, and each one command with no in-process action.
+    return unit.stage == "train" and unit.argv is not None and unit.action is None
 
 
 def reproduce_main(args: argparse.Namespace) -> int:
@@ -437,6 +536,8 @@ def reproduce_main(args: argparse.Namespace) -> int:
         raise ValueError(f"--seeds {unknown} are not seeds of preset {preset_path.name} ({preset['seeds']})")
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     out = Path(args.out or Path("results") / str(preset.get("name", preset_path.stem)))
     units = plan(preset, out, envs, seeds, args.workers, learner_process=args.learner_process)
     stages = set(args.stages or STAGES)
@@ -464,7 +565,17 @@ def reproduce_main(args: argparse.Namespace) -> int:
     )
     history.write_text(json.dumps({"runs": runs}, indent=2))
     start = time.perf_counter()
-    outcomes = [(u.key, run_unit(u, log, i, len(selected))) for i, u in enumerate(selected, 1)]
+    outcomes: list[tuple[str, str]] = []
+    index = 0
+    while index < len(selected):
+        batch = list(itertools.takewhile(_runs_side_by_side, selected[index:])) if args.jobs > 1 else []
+        if len(batch) > 1:
+            done = run_units_side_by_side(batch, log, index + 1, len(selected), args.jobs, out / "logs")
+            outcomes += [(unit.key, what) for unit, what in zip(batch, done, strict=True)]
+            index += len(batch)
+        else:
+            outcomes.append((selected[index].key, run_unit(selected[index], log, index + 1, len(selected))))
+            index += 1
     ran = sum(1 for _, what in outcomes if what == "ran")
     print(
         json.dumps(

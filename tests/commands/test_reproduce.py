@@ -116,6 +116,29 @@ def test_the_learner_process_flag_reaches_training_and_leaves_the_hashes_alone(t
     assert split["maritime/distill"].digest() == plain["maritime/distill"].digest()
 
 
+def test_training_units_side_by_side_compute_what_they_compute_one_at_a_time(tmp_path, capsys):
+    preset = _preset(tmp_path, seeds=[0, 1], train={"algos": ["iqn"]})
+    one, two = tmp_path / "one", tmp_path / "two"
+    for out, jobs in ((one, "1"), (two, "2")):
+        code, stdout, err = _reproduce(preset, out, capsys, "--stages", "distill", "train", "--jobs", jobs)
+        assert code == 0, err
+    assert stdout.count("running, output in") == 2 and "finished in" in stdout
+    for seed in (0, 1):
+        run = f"maritime/train/iqn_s{seed}"
+        assert (two / run / "curve.csv").read_text() == (one / run / "curve.csv").read_text()
+        assert "[train]" in (two / "logs" / f"maritime_train_iqn_s{seed}.log").read_text()
+    log = json.loads((two / "stages.json").read_text())
+    assert {"maritime/train/iqn_s0", "maritime/train/iqn_s1"} <= {k for k, v in log.items() if "finished" in v}
+    code, stdout, _ = _reproduce(preset, two, capsys, "--stages", "train", "--jobs", "2")  # finished: skipped
+    assert code == 0 and stdout.count("done, skipped") == 2
+
+    (tmp_path / "bad_train.yml").write_text(TINY_TRAIN + "learning_rate: fast\n")  # fails inside the command
+    broken = _preset(tmp_path, seeds=[0, 1], train={"algos": ["iqn"], "config": {"maritime": "bad_train.yml"}})
+    code, _, err = _reproduce(broken, tmp_path / "three", capsys, "--stages", "train", "--jobs", "2")
+    assert code != 0 and "maritime/train/iqn_s0" in err and "maritime_train_iqn_s0.log" in err
+    assert "learning_rate" in (tmp_path / "three" / "logs" / "maritime_train_iqn_s0.log").read_text()
+
+
 def test_a_stage_whose_inputs_are_missing_names_what_to_run_first(tmp_path, capsys):
     code, _, err = _reproduce(_preset(tmp_path), tmp_path / "run", capsys, "--stages", "evolve")
     assert code == 2 and "waits for" in err and "pgm_iqn_s0/final_model.zip" in err
