@@ -20,8 +20,8 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
 - ``cartpole_learn``: env steps per second of ``learn()`` on CartPole-v1 (train_freq 4, batch 32), in two pairings:
   ``small`` (IQN torso [64] + head [64], N = N' = 8, K = 32 vs QR-DQN [64, 64] with 8 quantiles) and ``wide`` (the
   issue's baseline, QR-DQN [256, 256] with 32 quantiles, vs IQN [256] + [256] with N = N' = 8 and with
-  N = N' = 32, K = 32). Tianshou 2.0.1's IQN (K = 32, N = N' = 8, Net[64]) is documented at 546 env steps/s here
-  (``shared/docs/peers.md`` §C.3), not measured by this script.
+  N = N' = 32, K = 32, the latter also with the learner process). Tianshou 2.0.1's IQN (K = 32, N = N' = 8, Net[64])
+  is documented at 546 env steps/s here (``shared/docs/peers.md`` §C.3), not measured by this script.
 
 Ratios (``ratios``) are against the baseline measured in the same run, except those marked ``documented``.
 
@@ -178,6 +178,9 @@ def cartpole_models(seed: int) -> dict[str, dict[str, Any]]:
             "QRDQN": lambda: QRDQN("MlpPolicy", env, policy_kwargs=dict(net_arch=[256, 256], n_quantiles=32), **common),
             "IQN": lambda: IQN("MlpPolicy", env, policy_kwargs=wide, **common),
             "IQN_N32": lambda: IQN("MlpPolicy", env, n_tau_train=32, n_tau_target=32, policy_kwargs=wide, **common),
+            "IQN_N32_learner_process": lambda: IQN(
+                "MlpPolicy", env, n_tau_train=32, n_tau_target=32, policy_kwargs=wide, learner_process=True, **common
+            ),
         },
     }
 
@@ -251,6 +254,9 @@ def main() -> None:
         "cartpole_small_iqn_learner_process_vs_qrdqn": round(cp["small"]["IQN_learner_process"] / cp["small"]["QRDQN"], 3),
         "cartpole_wide_iqn_vs_qrdqn": round(cp["wide"]["IQN"] / cp["wide"]["QRDQN"], 3),
         "cartpole_wide_iqn_n32_vs_qrdqn": round(cp["wide"]["IQN_N32"] / cp["wide"]["QRDQN"], 3),
+        "cartpole_wide_iqn_n32_learner_process_vs_qrdqn": round(
+            cp["wide"]["IQN_N32_learner_process"] / cp["wide"]["QRDQN"], 3
+        ),
         "cartpole_small_iqn_vs_tianshou_documented": round(cp["small"]["IQN"] / TIANSHOU_IQN_CARTPOLE_STEPS_PER_S, 3),
         "cartpole_small_iqn_learner_process_vs_tianshou_documented": round(
             cp["small"]["IQN_learner_process"] / TIANSHOU_IQN_CARTPOLE_STEPS_PER_S, 3
