@@ -848,19 +848,22 @@ def claim_trial(study: optuna.Study) -> optuna.Trial | None:
     Atomically take a WAITING trial (a ticket) of the study, or ``None`` when none is left.
 
     ``Study.ask`` would create a new trial when it finds none, overshooting the total when several processes race
-    for the last ticket; here only the storage's atomic ``WAITING -> RUNNING`` transition hands out trials.
+    for the last ticket; here only the storage's ``WAITING -> RUNNING`` transition hands out trials, under a
+    :func:`study_lock`: that transition is a read then a write, and SQLite ignores the row lock Optuna asks for, so two
+    processes could both take one ticket (seen: two runs of one trial number writing one model file).
 
     :param study: The study.
     """
     from optuna.exceptions import UpdateFinishedTrialError
 
     storage = study._storage  # the study's own storage object, as Study.ask uses it
-    for frozen in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-        try:
-            if storage.set_trial_state_values(frozen._trial_id, state=TrialState.RUNNING):
-                return optuna.Trial(study, frozen._trial_id)
-        except UpdateFinishedTrialError:
-            continue  # another process ran it meanwhile
+    with study_lock(storage, f"{study.study_name}.guider-claim-lock"):
+        for frozen in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+            try:
+                if storage.set_trial_state_values(frozen._trial_id, state=TrialState.RUNNING):
+                    return optuna.Trial(study, frozen._trial_id)
+            except UpdateFinishedTrialError:
+                continue  # another process ran it meanwhile
     return None
 
 
