@@ -457,10 +457,15 @@ def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
             raise ValueError(f"{unit.key}: `guider {unit.argv[0]}` exited with status {code}")
     if unit.action is not None:
         info = unit.action() or {}
+    _finish(unit, log, digest, start, prefix, info)
+    return "ran"
+
+
+def _finish(unit: Unit, log: StageLog, digest: str, start: float, prefix: str, info: dict[str, Any]) -> None:
+    """Record a unit as finished (with its wall time since ``start``)."""
     seconds = time.perf_counter() - start
     log.mark(unit.key, digest, {"argv": unit.argv}, seconds, info)
     print(f"{prefix}: finished in {seconds:.1f} s", flush=True)
-    return "ran"
 
 
 def run_units_side_by_side(units: Sequence[Unit], log: StageLog, first: int, total: int, jobs: int, logs: Path) -> list[str]:
@@ -507,10 +512,8 @@ def run_units_side_by_side(units: Sequence[Unit], log: StageLog, first: int, tot
                 if code != 0:
                     failures.append(f"{unit.key}: the command exited with status {code} (see {output})")
                     continue
-                seconds = time.perf_counter() - start
-                log.mark(unit.key, digest, {"argv": unit.argv}, seconds, {})
+                _finish(unit, log, digest, start, prefix, {})
                 outcomes[position] = "ran"
-                print(f"{prefix}: finished in {seconds:.1f} s", flush=True)
     if failures:
         raise ValueError("; ".join(failures))
     return outcomes
