@@ -14,15 +14,16 @@ sub-commands (``--dry-run`` prints them, so any unit can also be run by hand):
    Fig. 4 learning curves, Fig. 5/7 plots, the PGM validation numbers, the evolved functions, the command and the
    versions.
 
-Resuming: ``OUT/stages.json`` records every unit with the hash of its command and of its input files (PGM,
-checkpoints, evolved function). A rerun skips finished units whose hash is unchanged; a unit that was interrupted
-resumes from its own checkpoints (training checkpoints, the evolution's per-generation log, the evaluation's
-``results.jsonl``); a unit whose configuration changed is rerun after its old folder is moved aside to
-``<folder>.stale-<n>`` (nothing is deleted); a changed evaluation starts from the old one's finished units (each
-keyed by its method, the content of its checkpoint and program, condition and seeds), so evaluating more seeds
-plays only the new ones. A long ``paper`` run goes in pieces: ``--stages train --seeds 0 1``, then ``--seeds 2 3 4``,
-then ``--stages evolve evaluate report``. ``--jobs N`` runs up to N training units at once, each in its own process
-(output in ``OUT/logs/``).
+Resuming: ``OUT/stages.json`` records every unit with the hash of its command and of its input files (training config,
+protocol, PGM, checkpoints, evolved function), paths inside ``OUT`` relative to it and the configs by content, so a
+run folder moved elsewhere or resumed from another checkout keeps its finished units. A rerun skips finished units
+whose hash is unchanged; a unit that was interrupted resumes from its own checkpoints (training checkpoints, the
+evolution's per-generation log, the evaluation's ``results.jsonl``); a unit whose configuration changed is rerun after
+its old folder is moved aside to ``<folder>.stale-<n>`` (nothing is deleted); a changed evaluation starts from the old
+one's finished units (each keyed by its method, the content of its checkpoint and program, condition and seeds), so
+evaluating more seeds plays only the new ones. A long ``paper`` run goes in pieces: ``--stages train --seeds 0 1``,
+then ``--seeds 2 3 4``, then ``--stages evolve evaluate report``. ``--jobs N`` runs up to N training units at once,
+each in its own process (output in ``OUT/logs/``).
 
 Presets (``--preset``): ``quick`` (minutes on a laptop; what ``make demo`` runs), ``paper`` (the paper's settings:
 3 x 0.5 M joint world steps, 5 seeds, 100 trials per condition, a 10 x 10 evolution; hours), or the path of a YAML
@@ -190,6 +191,7 @@ class Unit:
     :param always: Rerun every time (cheap units such as the report).
     :param run_flags: Flags that change how ``argv`` runs, not what it computes (``--learner-process``): passed to the
         command, left out of the hash, so that a finished unit stays finished without them.
+    :param out: The run's output folder: paths inside it enter the hash relative to it.
     """
 
     key: str
@@ -201,10 +203,24 @@ class Unit:
     action: Callable[[], Any] | None = None
     always: bool = False
     run_flags: list[str] = field(default_factory=list)
+    out: Path | None = None
 
     def digest(self) -> str:
-        """Hash of the command and the input files' contents."""
-        return config_hash({"argv": self.argv, "inputs": {str(p): file_digest(str(p)) for p in self.inputs}})
+        """
+        Hash of the command and the input files' contents, the same wherever the run folder and the checkout lie:
+        paths inside ``out`` count relative to it, other input files (configs, protocols) by name and content. A run
+        folder moved elsewhere, or resumed from another checkout, keeps its finished units; an edited config reruns.
+        """
+        outside = {str(p): f"<{p.name}>" for p in self.inputs if self.out is None or not p.is_relative_to(self.out)}
+        prefix = f"{self.out}{os.sep}" if self.out is not None else None
+
+        def portable(text: str) -> str:
+            if text in outside:
+                return outside[text]
+            return text.replace(prefix, f"<out>{os.sep}") if prefix else text  # also inside --method-json values
+
+        argv = None if self.argv is None else [portable(arg) for arg in self.argv]
+        return config_hash({"argv": argv, "inputs": [[portable(str(p)), file_digest(str(p))] for p in self.inputs]})
 
     def missing_inputs(self) -> list[Path]:
         """Inputs not (yet) on disk."""
@@ -241,7 +257,8 @@ def plan(
         argv += _flags(
             distill, {"snapshots": "--snapshots", "epochs": "--epochs", "behaviour": "--behaviour", "seed": "--seed"}
         )
-        units.append(Unit(f"{env}/distill", "distill", argv, outputs=[pgm, root / "distill" / "validation.json"]))
+        outputs = [pgm, root / "distill" / "validation.json"]
+        units.append(Unit(f"{env}/distill", "distill", argv, outputs=outputs, out=out))
 
         for seed in seeds:
             for algo in train["algos"]:
@@ -258,13 +275,14 @@ def plan(
                         "curve_every": "--curve-every",
                     },
                 )
-                inputs = []
+                inputs = [Path(train["config"][env])]
                 if algo == "pgm_iqn":
                     argv += ["--guidance", str(pgm), "--percentile", str(train.get("percentile", 90.0))]
-                    inputs = [pgm]
+                    inputs.append(pgm)
                 outputs = [folder / "final_model.zip", folder / "curve.csv"]
                 run_flags = ["--learner-process"] if learner_process else []
-                units.append(Unit(f"{env}/train/{algo}_s{seed}", "train", argv, inputs, outputs, folder, run_flags=run_flags))
+                key = f"{env}/train/{algo}_s{seed}"
+                units.append(Unit(key, "train", argv, inputs, outputs, folder, run_flags=run_flags, out=out))
 
         checkpoint_seed = evolve.get("checkpoint_seed", preset["seeds"][0])
         phase1 = _run_folder(out, env, "pgm_iqn" if "pgm_iqn" in train["algos"] else "iqn", checkpoint_seed)
@@ -284,13 +302,13 @@ def plan(
         argv += ["--workers", str(workers or evolve.get("workers", 1))]
         compare = _comparison_action(env, phase1_model, folder, evolve, workers)
         outputs = [folder / "best_risk_alpha.py", folder / "comparison.json"]
-        units.append(Unit(f"{env}/evolve", "evolve", argv, [phase1_model], outputs, folder, compare))
+        units.append(Unit(f"{env}/evolve", "evolve", argv, [phase1_model], outputs, folder, compare, out=out))
 
         folder = root / "eval"
         argv = ["evaluate", "--protocol", evaluate["protocol"][env], "--out", str(folder), "--no-progress"]
         argv += ["--workers", str(workers or evaluate.get("workers", 1))]
         argv += _flags(evaluate, {"trials": "--trials", "chunk_size": "--chunk-size"})
-        inputs = []
+        inputs = [Path(evaluate["protocol"][env])]
         for label, (name, run) in EVALUATED_METHODS.items():
             if run is None:
                 argv += ["--method-json", json.dumps({"name": name, "label": label})]
@@ -305,7 +323,7 @@ def plan(
                 argv += ["--method-json", json.dumps({"name": name, "kwargs": kwargs, "label": label, "seed": seed})]
                 inputs += [model] + ([Path(kwargs["program"])] if "program" in kwargs else [])
         inputs = list(dict.fromkeys(inputs))
-        units.append(Unit(f"{env}/evaluate", "evaluate", argv, inputs, [folder / "table.md"], folder))
+        units.append(Unit(f"{env}/evaluate", "evaluate", argv, inputs, [folder / "table.md"], folder, out=out))
 
     units.append(
         Unit(

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from sb3_guider.baselines import IAPFController, RVOController
+from sb3_guider.commands import file_digest
 from sb3_guider.common.risk import ConstantRisk, RiskAdapter
 from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk
 from sb3_guider.ieqn import IEQN
@@ -121,8 +123,14 @@ class MethodSpec:
 
     @property
     def key(self) -> str:
-        """Short stable hash of the spec."""
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+        """
+        Short stable hash of the instance: the spec, with each file an argument names (a checkpoint, a program) by
+        its content, not its path, so that a moved run folder keeps its results and a retrained checkpoint does not.
+        """
+        data = self.to_dict()
+        files = file_fingerprints(self)
+        data["kwargs"] = {name: {"file": files[name]} if name in files else value for name, value in data["kwargs"].items()}
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
     def build(self, factory: MethodFactory | None = None) -> Predictor:
         """
@@ -131,6 +139,29 @@ class MethodSpec:
         :param factory: The factory to use (workers get it from the parent); defaults to the registry entry.
         """
         return (factory or method_factory(self.name))(**dict(self.kwargs))
+
+
+_DIGESTS: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> digest: each file read once per process
+
+
+def file_fingerprints(spec: MethodSpec) -> dict[str, str]:
+    """
+    Digest (:func:`~sb3_guider.commands.file_digest`) of the content of every file a spec's arguments name (a string
+    argument that is the path of a file).
+
+    :param spec: The method.
+    :return: Argument name -> digest, for the arguments that name files.
+    """
+    fingerprints = {}
+    for name, value in sorted(spec.kwargs.items()):
+        if not isinstance(value, str) or not os.path.isfile(value):
+            continue
+        status = os.stat(value)
+        cache_key = (os.path.abspath(value), status.st_size, status.st_mtime_ns)
+        if cache_key not in _DIGESTS:
+            _DIGESTS[cache_key] = file_digest(value)
+        fingerprints[name] = _DIGESTS[cache_key]
+    return fingerprints
 
 
 def as_spec(method: str | MethodSpec) -> MethodSpec:

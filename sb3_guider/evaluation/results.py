@@ -21,12 +21,15 @@ class EvaluationResults:
     :param specs: The method instances, in the order given.
     :param episodes: Every episode, sorted by (method, condition, trial) in protocol order.
     :param complete: Whether every unit of the run has finished (false after ``max_units`` stopped it).
+    :param spec_keys: The specs' keys (:attr:`MethodSpec.key`) when the episodes were put together; empty: taken on
+        first use. A key reads the files a spec names, which may change or move after the evaluation.
     """
 
     protocol: Protocol
     specs: tuple[MethodSpec, ...]
     episodes: tuple[EpisodeRecord, ...]
     complete: bool = True
+    spec_keys: tuple[str, ...] = ()
 
     @classmethod
     def build(
@@ -40,10 +43,11 @@ class EvaluationResults:
         :param episodes: Their episodes, in any order.
         :param complete: Whether all units finished.
         """
-        spec_order = {s.key: i for i, s in enumerate(specs)}
+        keys = tuple(s.key for s in specs)
+        spec_order = {key: i for i, key in enumerate(keys)}
         condition_order = {c.name: i for i, c in enumerate(protocol.conditions)}
         ordered = sorted(episodes, key=lambda e: (spec_order[e.method], condition_order[e.condition], e.trial))
-        return cls(protocol, tuple(specs), tuple(ordered), complete)
+        return cls(protocol, tuple(specs), tuple(ordered), complete, keys)
 
     @property
     def labels(self) -> list[str]:
@@ -57,7 +61,18 @@ class EvaluationResults:
         :param spec: The instance.
         :param condition: A condition name, or ``None`` for the whole protocol.
         """
-        return list(self._episodes_by_instance.get((spec.key, condition), ()))
+        return list(self._episodes_by_instance.get((self._key(spec), condition), ()))
+
+    @cached_property
+    def _spec_keys(self) -> tuple[str, ...]:
+        return self.spec_keys or tuple(s.key for s in self.specs)
+
+    def _key(self, spec: MethodSpec) -> str:
+        """The key ``spec`` had when these results were put together (its key now if it is not one of the specs)."""
+        for own, key in zip(self.specs, self._spec_keys, strict=True):
+            if own is spec or own == spec:
+                return key
+        return spec.key
 
     @cached_property
     def _episodes_by_instance(self) -> dict[tuple[str, str | None], list[EpisodeRecord]]:
@@ -80,7 +95,7 @@ class EvaluationResults:
         :param spec: The instance.
         :param condition: A condition name, or ``None``: pooled over every episode of the protocol.
         """
-        key = (spec.key, condition)
+        key = (self._key(spec), condition)
         if key not in self._metrics_by_instance:
             self._metrics_by_instance[key] = condition_metrics(self.episodes_of(spec, condition))
         return dict(self._metrics_by_instance[key])
@@ -95,7 +110,7 @@ class EvaluationResults:
         per_instance = [
             self.metrics(s, condition)
             for s in self.specs
-            if s.display == label and (s.key, condition) in self._episodes_by_instance
+            if s.display == label and (self._key(s), condition) in self._episodes_by_instance
         ]
         return {m: summarise(values[m] for values in per_instance) for m in METRICS}
 

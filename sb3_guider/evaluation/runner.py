@@ -6,11 +6,11 @@ only on the unit: not on the worker that ran it, the worker count or the order u
 therefore sees the identical scenarios.
 
 Resume: each finished unit is appended as one JSON line to ``<out>/results.jsonl`` (and flushed) by the parent
-process. A unit's key hashes the method spec, the content of the files its arguments name (a checkpoint, an evolved
-program: retrained or re-evolved files are evaluated again), the world, the condition's parameters and the chunk's
-seeds; a rerun skips the units whose key is already in the file, so an interrupted run continues where it stopped,
-and a run with more methods or seeds reuses the units it shares with an earlier one. A truncated last line (a crash
-while writing) is ignored.
+process. A unit's key hashes the method spec with the files its arguments name (a checkpoint, an evolved program) by
+content, not path (retrained or re-evolved files are evaluated again; a moved run folder is not), the world, the
+condition's parameters and the chunk's seeds; a rerun skips the units whose key is already in the file, so an
+interrupted run continues where it stopped, and a run with more methods or seeds reuses the units it shares with an
+earlier one. A truncated last line (a crash while writing) is ignored.
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from guider_envs import BatchedWorld, Scenario, ScenarioError
-from sb3_guider.commands import file_digest
 from sb3_guider.evaluation.methods import MethodFactory, MethodSpec, Predictor, as_spec, method_factory
 from sb3_guider.evaluation.metrics import EpisodeRecord
 from sb3_guider.evaluation.protocol import Condition, Protocol, load_protocol
@@ -71,37 +70,13 @@ class WorkUnit:
     def key(self) -> str:
         """Stable identifier: what determines the unit's episodes."""
         payload = {
-            "method": self.spec.to_dict(),
-            "files": file_fingerprints(self.spec),
+            "method": self.spec.key,  # the spec, with its files by content
             "world": self.world,
             "rewards": self.rewards,
             "condition": self.condition.fingerprint(),
             "seeds": [self.condition.seed_start + self.first_trial, self.condition.seed_start + self.last_trial],
         }
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
-
-
-_DIGESTS: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> digest: each file read once per process
-
-
-def file_fingerprints(spec: MethodSpec) -> dict[str, str]:
-    """
-    Digest (:func:`~sb3_guider.commands.file_digest`) of the content of every file a spec's arguments name (a string
-    argument that is the path of a file).
-
-    :param spec: The method.
-    :return: Argument name -> digest, for the arguments that name files.
-    """
-    fingerprints = {}
-    for name, value in sorted(spec.kwargs.items()):
-        if not isinstance(value, str) or not os.path.isfile(value):
-            continue
-        status = os.stat(value)
-        cache_key = (os.path.abspath(value), status.st_size, status.st_mtime_ns)
-        if cache_key not in _DIGESTS:
-            _DIGESTS[cache_key] = file_digest(value)
-        fingerprints[name] = _DIGESTS[cache_key]
-    return fingerprints
 
 
 def _single_thread() -> int | None:

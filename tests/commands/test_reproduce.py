@@ -116,6 +116,35 @@ def test_the_learner_process_flag_reaches_training_and_leaves_the_hashes_alone(t
     assert split["maritime/distill"].digest() == plain["maritime/distill"].digest()
 
 
+def _fake_inputs(units):
+    """Every input file of ``units`` that lies in the run folder, with content that names only its place in it."""
+    for unit in units:
+        for path in unit.inputs:
+            if unit.out in path.parents:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(str(path.relative_to(unit.out)))
+
+
+def test_unit_hashes_follow_contents_not_the_places_of_the_run_folder_and_checkout(tmp_path):
+    preset, _ = load_reproduce_preset(str(_preset(tmp_path, seeds=[0, 1])))
+    here = plan(preset, tmp_path / "run", ["maritime"], [0, 1], None)
+    _fake_inputs(here)
+    moved_checkout = tmp_path / "clone"  # the preset and its files in another checkout, the run folder moved too
+    moved_checkout.mkdir()
+    for name in ("tiny.yml", "tiny_train.yml", "tiny_eval.yml"):
+        (moved_checkout / name).write_text((tmp_path / name).read_text())
+    preset_there, _ = load_reproduce_preset(str(moved_checkout / "tiny.yml"))
+    there = plan(preset_there, tmp_path / "moved" / "run", ["maritime"], [0, 1], None)
+    _fake_inputs(there)
+    assert [unit.argv for unit in here] != [unit.argv for unit in there]
+    digests = [unit.digest() for unit in there]
+    assert [unit.digest() for unit in here] == digests
+
+    (moved_checkout / "tiny_train.yml").write_text(TINY_TRAIN + "gamma: 0.9\n")  # an edited training config
+    changed = {unit.key for unit, before in zip(there, digests, strict=True) if unit.digest() != before}
+    assert changed == {"maritime/train/pgm_iqn_s0", "maritime/train/pgm_iqn_s1"}
+
+
 def test_training_units_side_by_side_compute_what_they_compute_one_at_a_time(tmp_path, capsys):
     preset = _preset(tmp_path, seeds=[0, 1], train={"algos": ["iqn"]})
     one, two = tmp_path / "one", tmp_path / "two"

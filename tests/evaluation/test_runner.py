@@ -14,8 +14,8 @@ from sb3_guider.evaluation import (
     registered_methods,
     work_units,
 )
+from sb3_guider.evaluation.methods import file_fingerprints
 from sb3_guider.evaluation.metrics import DETERMINISTIC_METRICS
-from sb3_guider.evaluation.runner import file_fingerprints
 from tests.evaluation import helpers
 from tests.evaluation.helpers import tiny_protocol
 
@@ -97,6 +97,17 @@ def test_units_follow_the_content_of_the_files_a_method_reads(tmp_path):
     results = evaluate([spec, other], protocol, out=out, chunk_size=3, progress=False)
     assert len(helpers.CALLS) == 2 and results.complete
     assert file_fingerprints(spec) == {"notes": hashlib.sha1(b"retrained").hexdigest()}
+
+    key = spec.key
+    moved = tmp_path / "elsewhere" / "checkpoint.txt"  # same content at another path (a moved run folder)
+    moved.parent.mkdir()
+    notes.rename(moved)
+    spec_moved = MethodSpec("noted_iapf", {"notes": str(moved)}, label="IAPF")
+    helpers.CALLS.clear()
+    assert spec_moved.key == key
+    again = evaluate([spec_moved, other], protocol, out=out, chunk_size=3, progress=False)
+    assert helpers.CALLS == [] and again.complete  # nothing played again
+    assert markdown_table(again, metrics=DETERMINISTIC_METRICS) == markdown_table(results, metrics=DETERMINISTIC_METRICS)
 
 
 def test_seeds_of_one_label_give_mean_and_sd(tmp_path):
