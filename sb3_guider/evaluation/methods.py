@@ -260,6 +260,26 @@ def make_guider(checkpoint: str, program: str, device: str = "cpu") -> RiskAdapt
     return RiskAdaptedModel(_load_iqn(checkpoint, device), load_validated(Path(program)))
 
 
+def make_planner(world: str = "maritime") -> Any:
+    """
+    Factory of the embedded teacher as a policy (:class:`~sb3_guider.guidance.PlannerTeacher`, the default label
+    source of the PGM), with the dynamics of ``world``: how good the knowledge is that the PGM distils.
+    """
+    from guider_envs.config import WORLD_PHYSICS
+    from sb3_guider.guidance import PlannerTeacher
+
+    if world not in WORLD_PHYSICS:
+        raise ValueError(f"unknown world {world!r}; choose one of {sorted(WORLD_PHYSICS)}")
+    return PlannerTeacher(physics=WORLD_PHYSICS[world])
+
+
+def make_pgm(path: str) -> Any:
+    """Factory of the Policy Guidance Model acting alone (:class:`~sb3_guider.guidance.PGMPolicy`) from a ``pgm.pt``."""
+    from sb3_guider.guidance import PGMPolicy
+
+    return PGMPolicy(path)
+
+
 register_method("iapf", make_iapf)
 register_method("rvo", make_rvo)
 register_method("iqn", make_iqn)
@@ -271,3 +291,6 @@ register_method("guider", make_guider)
 register_method("guider-wo-ra", make_iqn)
 register_method("guider-ada", make_ada_iqn)
 register_method("guider-art", make_art_iqn)
+# the knowledge source and its distillation as policies (diagnostics, not rows of the paper's tables)
+register_method("planner", make_planner)
+register_method("pgm", make_pgm)

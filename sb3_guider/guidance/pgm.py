@@ -642,6 +642,32 @@ class NumpyPGM:
         return prior, branch
 
 
+class PGMPolicy:
+    """
+    The Policy Guidance Model acting alone, an SB3-style policy: every robot takes the argmax of the fine head, with
+    no gating and no RL agent. A measure of the distilled knowledge itself (how far its advice carries on the states
+    a policy visits), not a method of the paper.
+
+    :param model: The trained PGM, or the path of a file saved by :meth:`PolicyGuidanceModel.save`.
+    """
+
+    def __init__(self, model: PolicyGuidanceModel | str | Path) -> None:
+        if not isinstance(model, PolicyGuidanceModel):
+            model = PolicyGuidanceModel.load(model)
+        self.pgm = NumpyPGM(model)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """Fine-head argmax of every row, shape ``(batch_size,)``."""
+        p_fine, _ = self.pgm.probabilities(observation)  # (batch_size, 9)
+        return p_fine.argmax(axis=1), state
+
+
 _BLOCK_PARAMS = (
     "ln1.weight",
     "ln1.bias",

@@ -67,3 +67,26 @@ def test_guider_method_deploys_a_validated_program(tmp_path):
     hostile.write_text("def risk_alpha(s):\n    return open('/etc/passwd') and 1.0\n")
     with pytest.raises(ValueError, match="open"):
         method_factory("guider")(checkpoint=checkpoint, program=str(hostile))
+
+
+def test_the_knowledge_source_and_its_distillation_are_evaluated_as_policies(tmp_path):
+    import torch as th
+
+    from sb3_guider.guidance import PGMConfig, PolicyGuidanceModel
+
+    th.manual_seed(0)
+    model = PolicyGuidanceModel(PGMConfig(d_model=32, n_heads=2, d_ff=64)).eval()
+    path = str(model.save(tmp_path / "pgm.pt"))
+    policy = method_factory("pgm")(path=path)
+    obs = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=1, seed=1).reset()
+    actions, _ = policy.predict(obs)
+    assert actions.tolist() == model.probabilities(obs)[0].argmax(dim=1).tolist()  # the fine head's argmax
+
+    specs = [MethodSpec("pgm", {"path": path}), MethodSpec("planner", {"world": "terrestrial"}, label="teacher")]
+    protocol = tiny_protocol(
+        world="terrestrial", defaults={"obstacles": 2, "vortices": 0, "min_start_goal": 30.0, "max_steps": 40, "trials": 3}
+    )
+    results = evaluate(specs, protocol, workers=1, progress=False)
+    assert {e.label for e in results.episodes} == {"pgm", "teacher"} and len(results.episodes) == 12
+    with pytest.raises(ValueError, match="unknown world 'lake'"):
+        method_factory("planner")(world="lake")
