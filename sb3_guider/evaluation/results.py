@@ -45,6 +45,12 @@ class EvaluationResults:
         """
         keys = tuple(s.key for s in specs)
         spec_order = {key: i for i, key in enumerate(keys)}
+        strangers = {e.label for e in episodes if e.method not in spec_order}
+        if strangers:
+            raise ValueError(
+                f"episodes of {sorted(strangers)} belong to none of the method specs: a file a spec names (checkpoint, "
+                "program) changed while it was evaluated; evaluate again"
+            )
         condition_order = {c.name: i for i, c in enumerate(protocol.conditions)}
         ordered = sorted(episodes, key=lambda e: (spec_order[e.method], condition_order[e.condition], e.trial))
         return cls(protocol, tuple(specs), tuple(ordered), complete, keys)

@@ -16,6 +16,7 @@ from sb3_guider.evaluation import (
 )
 from sb3_guider.evaluation.methods import file_fingerprints
 from sb3_guider.evaluation.metrics import DETERMINISTIC_METRICS
+from sb3_guider.evaluation.results import EvaluationResults
 from tests.evaluation import helpers
 from tests.evaluation.helpers import tiny_protocol
 
@@ -108,6 +109,16 @@ def test_units_follow_the_content_of_the_files_a_method_reads(tmp_path):
     again = evaluate([spec_moved, other], protocol, out=out, chunk_size=3, progress=False)
     assert helpers.CALLS == [] and again.complete  # nothing played again
     assert markdown_table(again, metrics=DETERMINISTIC_METRICS) == markdown_table(results, metrics=DETERMINISTIC_METRICS)
+
+
+def test_episodes_of_a_checkpoint_that_changed_meanwhile_are_refused_by_name(tmp_path):
+    notes = tmp_path / "checkpoint.txt"
+    notes.write_text("first training")
+    spec = MethodSpec("noted_iapf", {"notes": str(notes)}, label="IAPF")
+    results = evaluate([spec], tiny_protocol(), chunk_size=3, progress=False)
+    notes.write_text("retrained")  # as if a training wrote the checkpoint while the evaluation ran
+    with pytest.raises(ValueError, match=r"\['IAPF'\] belong to none of the method specs"):
+        EvaluationResults.build(results.protocol, [spec], results.episodes)
 
 
 def test_seeds_of_one_label_give_mean_and_sd(tmp_path):
