@@ -231,7 +231,12 @@ def curves_summary(
 
 
 def _statistics(values: list[float]) -> dict[str, Any]:
-    """Mean and SD over runs (runs without a value, NaN, left out), and the values."""
+    """
+    Mean and sample SD (``ddof=1``, 0 for one run; as Table 3's :func:`~sb3_guider.evaluation.metrics.summarise`) over
+    runs (runs without a value, NaN, left out), and the values.
+    """
     finite = [v for v in values if np.isfinite(v)]
-    mean, std = (float(np.mean(finite)), float(np.std(finite))) if finite else (float("nan"), float("nan"))
-    return {"mean": mean, "std": std, "runs": values}
+    if not finite:
+        return {"mean": float("nan"), "std": float("nan"), "runs": values}
+    std = float(np.std(finite, ddof=1)) if len(finite) > 1 else 0.0
+    return {"mean": float(np.mean(finite)), "std": std, "runs": values}

@@ -79,7 +79,7 @@ def test_values_at_the_end_of_each_stage(tmp_path):
     successes = stage_end_values([a, b], "successes")
     assert successes[0] == [4.0, 3.0] and successes[1] == [9.0, 8.0] and successes[2][0] == 14.0
     stages = curves_summary({"IQN": [a, b]})["IQN"]["stages"]
-    assert stages[1]["successes"]["mean"] == pytest.approx(8.5) and stages[1]["successes"]["std"] == pytest.approx(0.5)
+    assert stages[1]["successes"]["mean"] == pytest.approx(8.5) and stages[1]["successes"]["std"] == pytest.approx(0.5**0.5)
     assert stages[2]["successes"]["mean"] == 14.0  # over the runs that reached the stage
     with pytest.raises(ValueError, match="unknown curve metric 'eval_tsr'"):
         stage_end_values([a], "eval_tsr")
