@@ -639,6 +639,24 @@ def _relative(path: Path, base: Path) -> str:
     return os.path.relpath(path, base)
 
 
+def _training_curves(train: Path) -> tuple[dict[str, list[Path]], list[str]]:
+    """
+    The learning curves of the finished training runs under ``train``, by method label, and the names of the runs
+    that have not finished (no ``final_model.zip``: still training or killed), which the report leaves out: a partial
+    curve's "final" values would be those of an earlier curriculum stage.
+    """
+    groups: dict[str, list[Path]] = {}
+    unfinished: list[str] = []
+    for algo, label in (("iqn", "IQN"), ("pgm_iqn", "PGM-IQN"), ("ieqn", "IEQN")):
+        curves = sorted(train.glob(f"{algo}_s*/curve.csv")) if train.is_dir() else []
+        curves = [c for c in curves if ".stale-" not in str(c)]
+        unfinished += [c.parent.name for c in curves if not (c.parent / "final_model.zip").is_file()]
+        curves = [c for c in curves if (c.parent / "final_model.zip").is_file()]
+        if curves:
+            groups[label] = curves
+    return groups, unfinished
+
+
 def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
     """
     Write ``OUT/report.md``, ``OUT/report.json`` and ``OUT/figures/`` from whatever stages have finished.
@@ -674,13 +692,11 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
         else:
             lines += ["(distill stage not run)", ""]
 
-        groups: dict[str, list[Path]] = {}
-        for algo, label in (("iqn", "IQN"), ("pgm_iqn", "PGM-IQN"), ("ieqn", "IEQN")):
-            curves = sorted((root / "train").glob(f"{algo}_s*/curve.csv")) if (root / "train").is_dir() else []
-            curves = [c for c in curves if ".stale-" not in str(c)]
-            if curves:
-                groups[label] = curves
+        groups, unfinished = _training_curves(root / "train")
+        section["unfinished_training_runs"] = unfinished
         lines += ["### Training curves (Fig. 4 style)", ""]
+        if unfinished:
+            lines += [f"Left out, not finished (no `final_model.zip`): {', '.join(unfinished)}.", ""]
         if groups:
             section["training"] = curves_summary(groups)
             try:

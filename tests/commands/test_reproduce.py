@@ -194,3 +194,24 @@ def test_shipped_presets_load_and_unknown_names_are_listed():
         assert path.name == f"{name}.yml" and set(preset["train"]["config"]) == {"maritime", "terrestrial"}
     with pytest.raises(ValueError, match="shipped: laptop, paper, quick"):
         load_reproduce_preset("nope")
+
+
+def test_the_report_leaves_out_training_runs_that_have_not_finished(tmp_path):
+    from sb3_guider.commands.reproduce import write_reproduce_report
+
+    header = "num_timesteps,joint_steps,stage,episodes,successes,collisions,mean_reward,success_rate,collision_rate\n"
+    for seed, successes, finished in ((0, 90, True), (1, 5, False)):  # seed 1 is still in its first stage
+        run = tmp_path / "maritime" / "train" / f"iqn_s{seed}"
+        run.mkdir(parents=True)
+        rows = [
+            (21 * i, 7 * i, 0 if i < 5 or not finished else 1, 10 * i, successes * i // 10, i, 1.0, 0.8, 0.2)
+            for i in range(1, 11)
+        ]
+        (run / "curve.csv").write_text(header + "".join(",".join(map(str, row)) + "\n" for row in rows))
+        if finished:
+            (run / "final_model.zip").write_bytes(b"")
+    data = write_reproduce_report(tmp_path, ["maritime"])
+    assert data["maritime"]["training"]["IQN"]["n_runs"] == 1
+    assert data["maritime"]["training"]["IQN"]["successes"]["runs"] == [90]
+    assert data["maritime"]["unfinished_training_runs"] == ["iqn_s1"]
+    assert "Left out, not finished (no `final_model.zip`): iqn_s1." in (tmp_path / "report.md").read_text()
