@@ -649,11 +649,14 @@ def _training_curves(train: Path) -> tuple[dict[str, list[Path]], list[str]]:
     unfinished: list[str] = []
     for algo, label in (("iqn", "IQN"), ("pgm_iqn", "PGM-IQN"), ("ieqn", "IEQN")):
         curves = sorted(train.glob(f"{algo}_s*/curve.csv")) if train.is_dir() else []
-        curves = [c for c in curves if ".stale-" not in str(c)]
-        unfinished += [c.parent.name for c in curves if not (c.parent / "final_model.zip").is_file()]
-        curves = [c for c in curves if (c.parent / "final_model.zip").is_file()]
-        if curves:
-            groups[label] = curves
+        finished = []
+        for curve in (c for c in curves if ".stale-" not in str(c)):
+            if (curve.parent / "final_model.zip").is_file():
+                finished.append(curve)
+            else:
+                unfinished.append(curve.parent.name)
+        if finished:
+            groups[label] = finished
     return groups, unfinished
 
 
