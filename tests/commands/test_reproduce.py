@@ -1,5 +1,7 @@
+import importlib.util
 import json
 import re
+from pathlib import Path
 
 import pytest
 import torch as th
@@ -53,6 +55,15 @@ def _preset(tmp_path, **changes):
     return path
 
 
+def _report_script(name):
+    """A script of ``reports/`` as a module."""
+    path = Path(__file__).resolve().parents[2] / "reports" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _reproduce(preset, out, capsys, *extra):
     code = main(["reproduce", "--env", "maritime", "--preset", str(preset), "--out", str(out), *extra])
     captured = capsys.readouterr()
@@ -94,6 +105,18 @@ def test_reproduce_runs_every_stage_then_skips_and_reruns_only_what_changed(tmp_
     assert (out / "maritime" / "eval" / "results.jsonl").read_text().splitlines()[: len(old_units)] == old_units
     log = json.loads((out / "stages.json").read_text())
     assert all("finished" in entry for entry in log.values())
+
+    # what gets committed (reports/collect_run.py) brings the run back on another machine (reports/restore_run.py):
+    # every unit is done there, the evaluation's finished units included
+    committed, elsewhere = tmp_path / "committed", tmp_path / "elsewhere"
+    _report_script("collect_run").collect(out, committed, models=True)
+    assert not list(committed.rglob("results.jsonl")) and (committed / "maritime" / "eval" / "results.jsonl.gz").is_file()
+    assert not list(committed.rglob("checkpoints"))
+    _report_script("restore_run").restore(committed, elsewhere)
+    restored = (elsewhere / "maritime" / "eval" / "results.jsonl").read_text()
+    assert restored == (out / "maritime" / "eval" / "results.jsonl").read_text()
+    code, stdout, _ = _reproduce(changed, elsewhere, capsys)
+    assert code == 0 and stdout.count("done, skipped") == 4
 
 
 def test_reproduce_dry_run_prints_the_plan_without_running(tmp_path, capsys):
@@ -215,3 +238,22 @@ def test_the_report_leaves_out_training_runs_that_have_not_finished(tmp_path):
     assert data["maritime"]["training"]["IQN"]["successes"]["runs"] == [90]
     assert data["maritime"]["unfinished_training_runs"] == ["iqn_s1"]
     assert "Left out, not finished (no `final_model.zip`): iqn_s1." in (tmp_path / "report.md").read_text()
+
+
+def test_restoring_a_committed_run_never_overwrites_other_contents(tmp_path):
+    committed, run = tmp_path / "committed", tmp_path / "run"
+    (committed / "maritime" / "train" / "iqn_s0").mkdir(parents=True)
+    (committed / "maritime" / "train" / "iqn_s0" / "curve.csv").write_text("step,success\n1,0.5\n")
+    (committed / "stages.json").write_text("{}")
+    (committed / "README.md").write_text("notes about the run, not part of it")
+    restore = _report_script("restore_run").restore
+    assert restore(committed, run) == 2 and not (run / "README.md").exists()
+    assert restore(committed, run) == 0  # the same contents are already there
+
+    (run / "stages.json").write_text('{"maritime/distill": {}}')  # the run went on here
+    (committed / "maritime" / "train" / "iqn_s1").mkdir()
+    (committed / "maritime" / "train" / "iqn_s1" / "curve.csv").write_text("step,success\n")
+    with pytest.raises(FileExistsError, match=r"differ from .*, nothing copied: .*stages\.json"):
+        restore(committed, run)
+    assert (run / "stages.json").read_text() == '{"maritime/distill": {}}'
+    assert not (run / "maritime" / "train" / "iqn_s1").exists()  # nothing copied when anything conflicts
