@@ -2,7 +2,8 @@
 (the inverse of ``collect_run.py``).
 
 Copied back: ``stages.json``, the PGMs and their validation, the evolved functions, each training run's final model and
-learning curve, the evaluation tables and each evaluation's finished units (``results.jsonl.gz`` -> ``results.jsonl``).
+learning curve, the evaluation tables and each evaluation's finished units (``results.jsonl.parts/*.jsonl.gz`` ->
+``results.jsonl``).
 Unit hashes are portable (paths inside the run folder count relative to it, configs by content), so ``guider reproduce
 --dry-run --out RUN_DIR`` then shows those units as done, a new training seed trains only itself, and an evaluation of
 more seeds plays only the new ones. The report folder's own notes and scripts at its top (``README.md``, ``*.py``) are
@@ -19,13 +20,17 @@ import shutil
 import sys
 from pathlib import Path
 
-PACKED = ".gz"
+PARTS = ".parts"
 
 
 def _contents(path: Path) -> bytes:
-    if path.suffix == PACKED:
-        with gzip.open(path, "rb") as packed:
-            return packed.read()
+    """A file's bytes; for a ``*.parts`` folder, its gzipped parts unpacked and joined in order."""
+    if path.is_dir():
+        parts = []
+        for part in sorted(path.glob("*.jsonl.gz")):
+            with gzip.open(part, "rb") as packed:
+                parts.append(packed.read())
+        return b"".join(parts)
     return path.read_bytes()
 
 
@@ -36,12 +41,13 @@ def restore(source: Path, target: Path) -> int:
     :raises FileExistsError: Naming every file of ``target`` that exists with other contents (nothing is copied then).
     """
     plan: list[tuple[Path, Path]] = []
-    for path in sorted(p for p in source.rglob("*") if p.is_file()):
+    for path in sorted(source.rglob("*")):
         relative = path.relative_to(source)
+        if path.is_dir() != (path.suffix == PARTS) or any(parent.suffix == PARTS for parent in relative.parents):
+            continue  # plain folders (their files come one by one), the files of a parts folder (read with it)
         if len(relative.parts) == 1 and (path.name == "README.md" or path.suffix == ".py"):
             continue
-        destination = target / (relative.with_suffix("") if path.suffix == PACKED else relative)
-        plan.append((path, destination))
+        plan.append((path, target / (relative.with_suffix("") if path.suffix == PARTS else relative)))
     conflicts = [str(d) for p, d in plan if d.is_file() and d.read_bytes() != _contents(p)]
     if conflicts:
         raise FileExistsError(f"files of {target} differ from {source}, nothing copied: {conflicts}")
@@ -50,7 +56,7 @@ def restore(source: Path, target: Path) -> int:
         if destination.is_file():
             continue  # the same contents
         destination.parent.mkdir(parents=True, exist_ok=True)
-        if path.suffix == PACKED:
+        if path.is_dir():
             destination.write_bytes(_contents(path))
         else:
             shutil.copyfile(path, destination)

@@ -110,7 +110,8 @@ def test_reproduce_runs_every_stage_then_skips_and_reruns_only_what_changed(tmp_
     # every unit is done there, the evaluation's finished units included
     committed, elsewhere = tmp_path / "committed", tmp_path / "elsewhere"
     _report_script("collect_run").collect(out, committed, models=True)
-    assert not list(committed.rglob("results.jsonl")) and (committed / "maritime" / "eval" / "results.jsonl.gz").is_file()
+    assert not list(committed.rglob("results.jsonl"))
+    assert list((committed / "maritime" / "eval" / "results.jsonl.parts").glob("*.jsonl.gz"))
     assert not list(committed.rglob("checkpoints"))
     _report_script("restore_run").restore(committed, elsewhere)
     restored = (elsewhere / "maritime" / "eval" / "results.jsonl").read_text()
@@ -257,3 +258,26 @@ def test_restoring_a_committed_run_never_overwrites_other_contents(tmp_path):
         restore(committed, run)
     assert (run / "stages.json").read_text() == '{"maritime/distill": {}}'
     assert not (run / "maritime" / "train" / "iqn_s1").exists()  # nothing copied when anything conflicts
+
+
+def test_the_evaluations_finished_units_travel_as_parts_that_keep_their_bytes_as_the_file_grows(tmp_path, monkeypatch):
+    collect_run, restore_run = _report_script("collect_run"), _report_script("restore_run")
+    monkeypatch.setattr(collect_run, "PART_LINES", 2)
+    run, committed = tmp_path / "run", tmp_path / "committed"
+    results = run / "maritime" / "eval" / "results.jsonl"
+    results.parent.mkdir(parents=True)
+    results.write_text("".join(f'{{"key": "{n}"}}\n' for n in range(5)))
+    parts = committed / "maritime" / "eval" / "results.jsonl.parts"
+    assert collect_run.collect(run, committed) == 3 and len(list(parts.iterdir())) == 3
+    before = {part.name: part.read_bytes() for part in parts.iterdir()}
+
+    with results.open("a") as handle:  # the evaluation played more units
+        handle.write('{"key": "5"}\n{"key": "6"}\n')
+    collect_run.collect(run, committed)
+    after = {part.name: part.read_bytes() for part in parts.iterdir()}
+    assert sorted(after) == ["0000.jsonl.gz", "0001.jsonl.gz", "0002.jsonl.gz", "0003.jsonl.gz"]
+    assert after["0000.jsonl.gz"] == before["0000.jsonl.gz"] and after["0001.jsonl.gz"] == before["0001.jsonl.gz"]
+
+    elsewhere = tmp_path / "elsewhere"
+    assert restore_run.restore(committed, elsewhere) == 1
+    assert (elsewhere / "maritime" / "eval" / "results.jsonl").read_text() == results.read_text()
