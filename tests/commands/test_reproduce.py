@@ -281,3 +281,29 @@ def test_the_evaluations_finished_units_travel_as_parts_that_keep_their_bytes_as
     elsewhere = tmp_path / "elsewhere"
     assert restore_run.restore(committed, elsewhere) == 1
     assert (elsewhere / "maritime" / "eval" / "results.jsonl").read_text() == results.read_text()
+
+
+def test_readme_table3_puts_the_paper_beside_the_run_and_gives_tsr_per_seed(tmp_path):
+    script = _report_script("paper/readme_table3")
+    folder = tmp_path / "eval"
+    folder.mkdir()
+    (folder / "table.md").write_text(
+        "# Evaluation\n\n## All conditions\n\n"
+        "| Method | TSR ↑ | ISR ↑ | CR ↓ | ACT(s) ↓ | EC ↓ | Time(ms) ↓ | Timeout ↓ | Path(m) ↓ |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+        "| IAPF | 22.60% | 76.19% | 12.63% | 60.68 | 200.47 | **0.035** | 11.19% | 81.65 |\n"
+        "| IQN | 40.00 ± 10.00% | 79.97% | 19.97% | 32.90 | 112.18 | 0.155 | 0.06% | 60.16 |\n\n"
+        "## robots=3\n\n| Method | TSR ↑ |\n|---|---|\n| IAPF | 54.00% |\n"
+    )
+    header = "label,method_seed,team_success\n"
+    rows = ["IAPF,,1", "IAPF,,0", "IQN,0,1", "IQN,0,0", "IQN,1,0", "IQN,1,0", "IQN,1,0", "IQN,1,1"]
+    (folder / "episodes.csv").write_text(header + "\n".join(rows) + "\n")
+    table = script.readme_table(script.all_conditions_rows(folder / "table.md"), "maritime")
+    lines = table.splitlines()
+    assert len(lines) == 4  # header, rule, two methods: the per-condition tables are not read
+    assert lines[2] == "| IAPF | 22.60% | 25.70% | 12.63% | 11.15% | 60.68 | 54.46 | **0.035** | 0.15 |"
+    assert lines[3].startswith("| IQN | 40.00 ± 10.00% | – | 19.97% | – |")  # the paper has no IQN row
+    assert script.tsr_per_seed(folder / "episodes.csv") == {"IAPF": {"": 50.0}, "IQN": {"0": 50.0, "1": 25.0}}
+    (folder / "table.md").write_text("no table here\n")
+    with pytest.raises(ValueError, match="no table"):
+        script.all_conditions_rows(folder / "table.md")
