@@ -15,15 +15,12 @@ import csv
 from collections import defaultdict
 from pathlib import Path
 
-from sb3_guider.evaluation.paper import PAPER_TABLE3
+from sb3_guider.evaluation.paper import PAPER_TABLE3, TABLE3_COLUMNS
+from sb3_guider.evaluation.report import HEADERS
 
-#: README columns: (heading in table.md, heading in the README, paper metric key).
-COLUMNS = (
-    ("TSR ↑", "TSR ↑", "tsr"),
-    ("CR ↓", "CR ↓", "cr"),
-    ("ACT(s) ↓", "ACT (s) ↓", "act"),
-    ("Time(ms) ↓", "Time (ms) ↓", "time_ms"),
-)
+#: The README's metrics; their headings are ``HEADERS`` in ``table.md`` and the paper's (``TABLE3_COLUMNS``) here.
+README_METRICS = ("tsr", "cr", "act", "time_ms")
+PAPER_HEADERS = dict(TABLE3_COLUMNS)
 
 
 def _cells(line: str) -> list[str]:
@@ -48,13 +45,13 @@ def all_conditions_rows(table_md: Path) -> list[dict[str, str]]:
 def readme_table(rows: list[dict[str, str]], world: str) -> str:
     """This run beside the paper, one column pair per metric (``–`` where the paper has no row)."""
     paper = PAPER_TABLE3[world]
-    header = "| Method | " + " | ".join(f"{title} | paper" for _, title, _ in COLUMNS) + " |"
-    lines = [header, "|---" * (1 + 2 * len(COLUMNS)) + "|"]
+    header = "| Method | " + " | ".join(f"{PAPER_HEADERS[key]} | paper" for key in README_METRICS) + " |"
+    lines = [header, "|---" * (1 + 2 * len(README_METRICS)) + "|"]
     for row in rows:
         method = row["Method"]
         cells = []
-        for source, _, key in COLUMNS:
-            cells += [row[source], paper[method][key] if method in paper else "–"]
+        for key in README_METRICS:
+            cells += [row[HEADERS[key]], paper[method][key] if method in paper else "–"]
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
