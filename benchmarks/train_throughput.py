@@ -7,8 +7,10 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
   QR-DQN the same entity encoders and head (``MultiRobotExtractor`` + ``[156, 156]``) with as many quantiles (8).
   ``gemm_floor_ms`` is the time of the matrix products alone of one IQN step (online and target forward, backward),
   each product timed here on random tensors of its shape: no implementation of this network on this CPU in float32
-  can do a step faster. The reference (Lin et al.'s ``Agent.train()``) is *documented*: 4.40 ms at batch 32 on one
-  thread of this machine (``shared/docs/reference_lin_stack.md`` §8c), not measured by this script.
+  can do a step faster. ``IQN_autograd`` is the same IQN with ``explicit_backward=False`` (the update through
+  autograd instead of :mod:`sb3_guider.iqn.explicit_backward`). The reference (Lin et al.'s ``Agent.train()``) is
+  *documented*: 4.40 ms at batch 32 on one thread of this machine (``shared/docs/reference_lin_stack.md`` §8c), not
+  measured by this script.
 - ``decision_ms``: one deterministic ``predict`` (K = 32 fractions) for a batch of 1 and of 12 robots; the
   reference's documented 0.31 ms (1 robot) and 0.84 ms (12 robots in one forward).
 - ``maritime_learn``: transitions (slot steps) per second of ``learn()`` on the Maritime curriculum's first stage
@@ -72,9 +74,12 @@ def multi_robot_models(seed: int) -> dict[str, OffPolicyAlgorithm]:
     )
     venv = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=5, n_obstacles=5, n_vortices=2), n_slots=10, seed=seed)
     iqn = IQN("MultiRobotPolicy", venv, n_tau_train=N_QUANTILES, n_tau_target=N_QUANTILES, **common)
+    autograd = IQN(
+        "MultiRobotPolicy", venv, n_tau_train=N_QUANTILES, n_tau_target=N_QUANTILES, explicit_backward=False, **common
+    )
     qrdqn_kwargs = dict(features_extractor_class=MultiRobotExtractor, net_arch=[156, 156], n_quantiles=N_QUANTILES)
     qrdqn = QRDQN("MlpPolicy", venv, policy_kwargs=qrdqn_kwargs, max_grad_norm=0.5, **common)
-    return {"IQN": iqn, "QRDQN": qrdqn}
+    return {"IQN": iqn, "IQN_autograd": autograd, "QRDQN": qrdqn}
 
 
 def _time_ms(fn: Any, repeats: int) -> float:
@@ -269,6 +274,9 @@ def main() -> None:
         iqn_b32 = result["grad_step_ms"]["IQN"]["32"]
         result["ratios"]["grad_step_b32_reference_documented_vs_iqn"] = round(REFERENCE_GRAD_STEP_MS_B32 / iqn_b32, 3)
         result["ratios"]["grad_step_b32_iqn_vs_gemm_floor"] = round(iqn_b32 / result["gemm_floor_ms"]["32"], 3)
+        result["ratios"]["grad_step_b32_autograd_vs_explicit_backward"] = round(
+            result["grad_step_ms"]["IQN_autograd"]["32"] / iqn_b32, 3
+        )
     result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     print(json.dumps(result, indent=2))
 

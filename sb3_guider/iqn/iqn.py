@@ -27,6 +27,7 @@ from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_nam
 from sb3_guider.common.buffers import is_multi_robot_n_step, multi_robot_n_step_buffer
 from sb3_guider.common.learner_process import LearnerProcess
 from sb3_guider.common.risk import RiskAdapter
+from sb3_guider.iqn.explicit_backward import ExplicitBackward, explicit_backward_for
 from sb3_guider.iqn.policies import (
     CnnPolicy,
     ImplicitQuantileNetwork,
@@ -99,6 +100,10 @@ class IQN(OffPolicyAlgorithm):
     :param learner_process: Run the gradient updates in a second process, overlapped with acting and the simulator
         (uses two cores; acting then uses parameters one update round old). See
         :mod:`sb3_guider.common.learner_process`.
+    :param explicit_backward: Compute the update's forward and backward passes with the hand-written backward of
+        :mod:`sb3_guider.iqn.explicit_backward` (the same gradients as autograd, in less time: README, Performance)
+        where the network is one it covers (the default networks of ``MlpPolicy`` and ``MultiRobotPolicy``);
+        other networks, and ``False``, train through autograd.
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
@@ -151,6 +156,7 @@ class IQN(OffPolicyAlgorithm):
         risk_adapter: RiskAdapter | None = None,
         log_uncertainty: bool = False,
         learner_process: bool = False,
+        explicit_backward: bool = True,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -216,6 +222,7 @@ class IQN(OffPolicyAlgorithm):
         self.log_uncertainty = log_uncertainty
         self.learner_process = learner_process
         self._learner: LearnerProcess | None = None
+        self.explicit_backward = explicit_backward
         # train_freq in transitions (None: SB3 semantics) and the user's gradient_steps, converted in _setup_model()
         self.train_freq_transitions = train_freq_transitions
         self.gradient_steps_per_update = gradient_steps
@@ -340,7 +347,11 @@ class IQN(OffPolicyAlgorithm):
                 all_taus = th.cat([target_taus, greedy_taus], dim=1)
             else:
                 all_taus = target_taus
-            next_quantiles = self.quantile_net_target(next_observations, all_taus)  # (batch_size, n_all_tau, n_actions)
+            passes = self._explicit_passes()
+            if passes is not None:
+                next_quantiles = passes[1].quantiles(next_observations, all_taus)  # (batch_size, n_all_tau, n_actions)
+            else:
+                next_quantiles = self.quantile_net_target(next_observations, all_taus)
             values = next_quantiles[:, : self.n_tau_target]  # (batch_size, n_tau_target, n_actions)
             if self.target_mode == "greedy":
                 next_actions = next_quantiles[:, self.n_tau_target :].mean(dim=1).argmax(dim=1)  # (batch_size,)
@@ -358,6 +369,7 @@ class IQN(OffPolicyAlgorithm):
         # Update learning rate according to schedule
         self._update_learning_rate(self.policy.optimizer)
 
+        passes = self._explicit_passes()
         losses = []
         for _ in range(gradient_steps):
             # Sample replay buffer
@@ -372,17 +384,22 @@ class IQN(OffPolicyAlgorithm):
 
             # Risk-neutral fractions of the online network, also passed to the loss
             taus = th.rand(n_samples, self.n_tau_train, device=self.device)  # (batch_size, n_tau_train)
-            current_quantiles = self.quantile_net(replay_data.observations, taus)  # (batch_size, n_tau_train, n_actions)
-            actions = replay_data.actions.long().view(-1, 1, 1).expand(n_samples, self.n_tau_train, 1)
-            current_quantiles = current_quantiles.gather(dim=2, index=actions).squeeze(dim=2)  # (batch_size, n_tau_train)
+            if passes is not None:  # the loss, and its gradient written into the parameters' .grad
+                loss = passes[0].loss_and_gradients(
+                    replay_data.observations, replay_data.actions, taus, target_quantiles, self.huber_kappa
+                )
+                losses.append(loss.item())
+            else:
+                current_quantiles = self.quantile_net(replay_data.observations, taus)  # (batch_size, n_tau_train, n_actions)
+                actions = replay_data.actions.long().view(-1, 1, 1).expand(n_samples, self.n_tau_train, 1)
+                current_quantiles = current_quantiles.gather(dim=2, index=actions).squeeze(dim=2)  # (batch_size, n_tau_train)
 
-            # Sum over the online fractions, mean over the target fractions and the batch
-            loss = quantile_huber_loss(current_quantiles, target_quantiles, taus, kappa=self.huber_kappa)
-            losses.append(loss.item())
+                # Sum over the online fractions, mean over the target fractions and the batch
+                loss = quantile_huber_loss(current_quantiles, target_quantiles, taus, kappa=self.huber_kappa)
+                losses.append(loss.item())
 
-            # Optimize the policy
-            self.policy.optimizer.zero_grad()
-            loss.backward()
+                self.policy.optimizer.zero_grad()
+                loss.backward()
             # Clip gradient norm
             if self.max_grad_norm is not None:
                 th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
@@ -533,6 +550,20 @@ class IQN(OffPolicyAlgorithm):
         self.policy_kwargs = {**self.policy_kwargs, "alpha": self.policy.alpha}
         super().save(path, exclude, include)
 
+    def _explicit_passes(self) -> tuple[ExplicitBackward, ExplicitBackward] | None:
+        """The online and target networks' :class:`ExplicitBackward`, cached per network; None to use autograd."""
+        if not self.explicit_backward:
+            return None
+        networks = (self.quantile_net, self.quantile_net_target)
+        cached = getattr(self, "_explicit_cache", None)
+        if cached is None or cached[0][0] is not networks[0] or cached[0][1] is not networks[1]:
+            online, target = explicit_backward_for(networks[0]), explicit_backward_for(networks[1])
+            passes = (
+                (online, target) if isinstance(online, ExplicitBackward) and isinstance(target, ExplicitBackward) else None
+            )
+            self._explicit_cache = (networks, passes)
+        return self._explicit_cache[1]
+
     def _optimized_parameters(self) -> list[th.nn.Parameter]:
         """The optimizer's parameters: the online network only (the target's have no gradient to clip), cached."""
         optimizer = self.policy.optimizer
@@ -549,6 +580,7 @@ class IQN(OffPolicyAlgorithm):
             "_clip_params",
             "_clip_owner",
             "_learner",
+            "_explicit_cache",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
