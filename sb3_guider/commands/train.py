@@ -103,6 +103,12 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="run the gradient updates in a second process, overlapped with acting and the simulator (uses two cores; "
         "acting then uses parameters one update round old); each process uses --threads torch threads",
     )
+    parser.add_argument(
+        "--compile-update",
+        action="store_true",
+        help="IQN: run the update's explicit forward and backward passes through torch.compile (needs a C++ compiler; "
+        "~10 s of compiling per process, then faster updates; the same results up to float rounding)",
+    )
     parser.add_argument("--verbose", type=int, default=0)
     parser.set_defaults(func=train_main)
     return parser
@@ -436,6 +442,7 @@ def _run_resolved(args: argparse.Namespace, config: dict[str, Any]) -> dict[str,
             args.algo, venv, config["hyperparameters"], args.seed, args.device, args.verbose, tensorboard_log=args.tensorboard
         )
     model.learner_process = args.learner_process  # how to run, not what: not part of run.json
+    model.compile_update = args.compile_update
     full = timesteps_for(len(curriculum) * config["stage_steps"], n_slots, curriculum)
     print(
         f"[train] {args.algo} on {args.env}: {total:,} timesteps (slot steps, {n_slots} per VecEnv step) = about "

@@ -19,7 +19,9 @@ IQN then trains it through autograd as before.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import warnings
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import torch as th
 from stable_baselines3.common.preprocessing import preprocess_obs
@@ -59,9 +61,10 @@ def _single_layer(part: str, modules: nn.Sequential) -> nn.Linear:
     return layers[0]
 
 
-def explicit_backward_for(net: nn.Module) -> ExplicitBackward | str:
+def explicit_backward_for(net: nn.Module, compile: bool = False) -> ExplicitBackward | str:
     """
     :param net: A quantile network
+    :param compile: Run its passes through ``torch.compile`` (see :class:`ExplicitBackward`)
     :return: Its :class:`ExplicitBackward`, or a sentence saying why the network is not covered
     """
     if type(net) is not ImplicitQuantileNetwork:
@@ -92,7 +95,18 @@ def explicit_backward_for(net: nn.Module) -> ExplicitBackward | str:
         return "the network has parameters outside its Linear layers"
     if any(p.dtype != th.float32 or not p.requires_grad for p in parameters):
         return "a parameter is not float32 or does not require a gradient"
-    return ExplicitBackward(net, encoders, torso, tau_embedding, head)
+    return ExplicitBackward(net, encoders, torso, tau_embedding, head, compile=compile)
+
+
+class _Shape(NamedTuple):
+    """How many layers of each part the flat weight list holds, and the observation's entity widths."""
+
+    encoder_sizes: tuple[int, ...]  # empty without encoders
+    n_torso: int
+    n_head: int
+
+
+Weights = list[tuple[th.Tensor, th.Tensor]]  # (weight, bias) of every Linear: encoders, torso, fraction embedding, head
 
 
 class _ForwardPass(NamedTuple):
@@ -107,16 +121,127 @@ class _ForwardPass(NamedTuple):
     head_activations: list[th.Tensor]  # the input of every head layer: (batch_size * n_tau, width)
 
 
+def _linear_relu(layer: tuple[th.Tensor, th.Tensor], x: th.Tensor) -> th.Tensor:
+    weight, bias = layer
+    return th.addmm(bias, x, weight.t()).relu_()
+
+
+def _forward(
+    shape: _Shape, weights: Weights, features: th.Tensor, taus: th.Tensor, cos_frequencies: th.Tensor
+) -> _ForwardPass:
+    """
+    The quantiles of ``features`` (the preprocessed, flattened observations) at ``taus`` ``(batch_size, n_tau)``, with
+    every activation the backward pass needs.
+    """
+    batch_size, n_tau = taus.shape
+    n_encoders = len(shape.encoder_sizes)
+    if n_encoders:
+        inputs = list(features.split(list(shape.encoder_sizes), dim=1))
+        encoded = [_linear_relu(layer, x) for layer, x in zip(weights[:n_encoders], inputs, strict=True)]
+        features = th.cat(encoded, dim=1)  # (batch_size, sum of encoder widths)
+    else:
+        inputs, encoded = [features], []
+    torso_activations = [features]
+    for layer in weights[n_encoders : n_encoders + shape.n_torso]:
+        torso_activations.append(_linear_relu(layer, torso_activations[-1]))
+    state_embedding = torso_activations[-1]  # (batch_size, embedding_dim)
+    cos = th.cos(taus.unsqueeze(-1) * cos_frequencies).view(batch_size * n_tau, -1)  # (batch_size * n_tau, n_cos)
+    tau_embedding = _linear_relu(weights[n_encoders + shape.n_torso], cos)  # (batch_size * n_tau, embedding_dim)
+    hidden = state_embedding.unsqueeze(1) * tau_embedding.view(batch_size, n_tau, -1)  # (batch_size, n_tau, dim)
+    head_activations = [hidden.view(batch_size * n_tau, -1)]
+    head = weights[len(weights) - shape.n_head :]
+    for layer in head[:-1]:
+        head_activations.append(_linear_relu(layer, head_activations[-1]))
+    weight, bias = head[-1]
+    quantiles = th.addmm(bias, head_activations[-1], weight.t())  # (batch_size * n_tau, n_actions)
+    return _ForwardPass(quantiles, inputs, encoded, torso_activations, cos, tau_embedding, head_activations)
+
+
+def _quantiles(shape: _Shape, weights: Weights, features: th.Tensor, taus: th.Tensor, cos_frequencies: th.Tensor) -> th.Tensor:
+    batch_size, n_tau = taus.shape
+    return _forward(shape, weights, features, taus, cos_frequencies).quantiles.view(batch_size, n_tau, -1)
+
+
+def _layer_gradients(output_grad: th.Tensor, layer_input: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """``(output_gradᵀ · input, Σ_rows output_grad)``: the gradients of a Linear layer's weight and bias."""
+    return output_grad.t() @ layer_input, output_grad.sum(dim=0)
+
+
+def _loss_and_gradients(
+    shape: _Shape,
+    weights: Weights,
+    features: th.Tensor,
+    actions: th.Tensor,
+    taus: th.Tensor,
+    target_quantiles: th.Tensor,
+    kappa: float,
+    cos_frequencies: th.Tensor,
+) -> tuple[th.Tensor, Weights]:
+    """The loss of :meth:`ExplicitBackward.loss_and_gradients` and the gradient of every (weight, bias) pair."""
+    batch_size, n_tau = taus.shape
+    n_target_tau = target_quantiles.shape[1]
+    forward = _forward(shape, weights, features, taus, cos_frequencies)
+    index = actions.long().view(-1, 1).repeat_interleave(n_tau, dim=0)  # (batch_size * n_tau, 1)
+    current = forward.quantiles.gather(1, index).view(batch_size, n_tau)  # θ_i, (batch_size, n_tau)
+
+    difference = current.unsqueeze(-1) - target_quantiles.unsqueeze(1)  # θ_i − y_j, (batch_size, n_tau, n_target)
+    tau = taus.unsqueeze(-1)  # (batch_size, n_tau, 1)
+    weight = th.where(difference > 0, 1.0 - tau, tau)  # |τ_i − 1{y_j < θ_i}|
+    scale = 1.0 / (kappa * n_target_tau * batch_size)
+    huber = th.nn.functional.huber_loss(difference, th.zeros_like(difference), reduction="none", delta=kappa)
+    loss = (weight * huber).sum() * scale
+    current_grad = (weight * difference.clamp(-kappa, kappa)).sum(dim=-1) * scale  # (batch_size, n_tau)
+
+    n_encoders = len(shape.encoder_sizes)
+    gradients: Weights = [None] * len(weights)  # type: ignore[list-item]  # filled from the last layer back
+    position = len(weights) - 1
+    # Head: only the taken action's output has a gradient
+    grad = th.zeros_like(forward.quantiles).scatter(1, index, current_grad.view(-1, 1))  # (batch_size * n_tau, n_actions)
+    gradients[position] = _layer_gradients(grad, forward.head_activations[-1])
+    grad = grad @ weights[position][0]  # (batch_size * n_tau, width)
+    for layer_input, output in reversed(list(zip(forward.head_activations[:-1], forward.head_activations[1:], strict=True))):
+        position -= 1
+        grad = _threshold_backward(grad, output, 0.0)
+        gradients[position] = _layer_gradients(grad, layer_input)
+        grad = grad @ weights[position][0]
+    # Hadamard product ψ(s) ⊙ φ(τ)
+    grad = grad.view(batch_size, n_tau, -1)  # (batch_size, n_tau, embedding_dim)
+    state_embedding = forward.torso_activations[-1]
+    state_grad = (grad * forward.tau_embedding.view(batch_size, n_tau, -1)).sum(dim=1)  # (batch_size, embedding_dim)
+    tau_grad = (grad * state_embedding.unsqueeze(1)).view(batch_size * n_tau, -1)
+    position -= 1
+    gradients[position] = _layer_gradients(_threshold_backward(tau_grad, forward.tau_embedding, 0.0), forward.cos)
+    # Torso, then the encoders (the first layer that reads the observation needs no input gradient)
+    grad = state_grad
+    for depth in range(shape.n_torso - 1, -1, -1):
+        position -= 1
+        grad = _threshold_backward(grad, forward.torso_activations[depth + 1], 0.0)
+        gradients[position] = _layer_gradients(grad, forward.torso_activations[depth])
+        if depth > 0 or n_encoders:
+            grad = grad @ weights[position][0]
+    if n_encoders:
+        widths = [weights[k][0].shape[0] for k in range(n_encoders)]
+        parts = zip(forward.encoder_inputs, forward.encoder_outputs, grad.split(widths, dim=1), strict=True)
+        for k, (layer_input, output, part) in enumerate(parts):
+            gradients[k] = _layer_gradients(_threshold_backward(part, output, 0.0), layer_input)
+    return loss, gradients
+
+
 class ExplicitBackward:
     """
     Forward pass (no autograd) and hand-written backward pass of one :class:`ImplicitQuantileNetwork` of ReLU layers.
     Build it with :func:`explicit_backward_for`, which checks the network's structure.
+
+    Both passes are pure functions of the layers' tensors, so ``compile=True`` can hand them to ``torch.compile``
+    (Inductor fuses the elementwise work between the matrix products into a few loops); that needs a C++ compiler and
+    ~10 s at the first update. If compiling fails, a warning says why and the passes run eagerly.
 
     :param net: The network
     :param encoders: ``MultiRobotExtractor``'s entity encoders (empty for ``FlattenExtractor``)
     :param torso: The torso's Linear layers (each followed by ReLU)
     :param tau_embedding: The fraction embedding's Linear layer (followed by ReLU)
     :param head: The head's Linear layers (ReLU after all but the last)
+    :param compile: Run the passes through ``torch.compile``
     """
 
     def __init__(
@@ -126,43 +251,41 @@ class ExplicitBackward:
         torso: list[nn.Linear],
         tau_embedding: nn.Linear,
         head: list[nn.Linear],
+        compile: bool = False,
     ) -> None:
         self.net = net
-        self.encoders = encoders
         extractor = net.features_extractor
-        self.encoder_sizes = list(extractor.sizes) if isinstance(extractor, MultiRobotExtractor) else []
-        self.torso = torso
-        self.tau_embedding = tau_embedding
-        self.head = head
-        self.parameters = list(net.parameters())
+        encoder_sizes = tuple(extractor.sizes) if isinstance(extractor, MultiRobotExtractor) else ()
+        self.shape = _Shape(encoder_sizes, len(torso), len(head))
+        self.layers = [*encoders, *torso, tau_embedding, *head]
+        self.parameters = [p for layer in self.layers for p in (layer.weight, layer.bias)]
+        self.compile = compile
+        self._passes: dict[str, Callable[..., Any]] = {"quantiles": _quantiles, "loss": _loss_and_gradients}
+        if compile:
+            self._passes = {name: th.compile(fn, dynamic=False) for name, fn in self._passes.items()}
 
-    def _forward(self, obs: PyTorchObs, taus: th.Tensor) -> _ForwardPass:
-        """The quantiles, with every activation the backward pass needs."""
+    def _run(self, name: str, *args: Any) -> Any:
+        """A pass, compiled if asked; a pass that fails to compile warns and runs eagerly from then on."""
+        weights = [(layer.weight.detach(), layer.bias.detach()) for layer in self.layers]
+        cos_frequencies = self.net.cos_frequencies
+        function = self._passes[name]
+        if not self.compile:
+            return function(self.shape, weights, *args, cos_frequencies)
+        try:
+            return function(self.shape, weights, *args, cos_frequencies)
+        except Exception as error:  # torch.compile's failures (no C++ compiler, an unsupported build) vary by platform
+            eager: Callable[..., Any] = _quantiles if name == "quantiles" else _loss_and_gradients
+            if function is eager:
+                raise
+            warnings.warn(f"torch.compile of the IQN update failed, running it eagerly: {error}", stacklevel=3)
+            self._passes[name] = eager
+            return eager(self.shape, weights, *args, cos_frequencies)
+
+    def _features(self, obs: PyTorchObs) -> th.Tensor:
         net = self.net
         observations = preprocess_obs(obs, net.observation_space, net.normalize_images)
         assert isinstance(observations, th.Tensor)  # no Dict spaces: explicit_backward_for covers no CombinedExtractor
-        features = th.flatten(observations, start_dim=1)
-        batch_size, n_tau = taus.shape
-        if self.encoders:  # (batch_size, sum of encoder widths)
-            inputs = list(features.split(self.encoder_sizes, dim=1))
-            encoded = [th.addmm(lin.bias, x, lin.weight.t()).relu_() for lin, x in zip(self.encoders, inputs, strict=True)]
-            features = th.cat(encoded, dim=1)
-        else:
-            inputs, encoded = [features], []
-        torso_activations = [features]
-        for layer in self.torso:
-            torso_activations.append(th.addmm(layer.bias, torso_activations[-1], layer.weight.t()).relu_())
-        state_embedding = torso_activations[-1]  # (batch_size, embedding_dim)
-        cos = th.cos(taus.unsqueeze(-1) * net.cos_frequencies).view(batch_size * n_tau, -1)  # (batch_size * n_tau, n_cos)
-        layer = self.tau_embedding
-        tau_embedding = th.addmm(layer.bias, cos, layer.weight.t()).relu_()  # (batch_size * n_tau, embedding_dim)
-        hidden = state_embedding.unsqueeze(1) * tau_embedding.view(batch_size, n_tau, -1)  # (batch_size, n_tau, dim)
-        head_activations = [hidden.view(batch_size * n_tau, -1)]
-        for layer in self.head[:-1]:
-            head_activations.append(th.addmm(layer.bias, head_activations[-1], layer.weight.t()).relu_())
-        last = self.head[-1]
-        quantiles = th.addmm(last.bias, head_activations[-1], last.weight.t())  # (batch_size * n_tau, n_actions)
-        return _ForwardPass(quantiles, inputs, encoded, torso_activations, cos, tau_embedding, head_activations)
+        return th.flatten(observations, start_dim=1)
 
     @th.no_grad()
     def quantiles(self, obs: PyTorchObs, taus: th.Tensor) -> th.Tensor:
@@ -176,8 +299,7 @@ class ExplicitBackward:
         batch_size = _batch_size(obs)
         if taus.ndim != 2 or taus.shape[0] not in (1, batch_size):
             raise ValueError(f"taus must have shape ({batch_size}, n_tau) or (1, n_tau), got {tuple(taus.shape)}")
-        taus = taus.expand(batch_size, -1)
-        return self._forward(obs, taus).quantiles.view(batch_size, taus.shape[1], -1)
+        return self._run("quantiles", self._features(obs), taus.expand(batch_size, -1).contiguous())
 
     @th.no_grad()
     def loss_and_gradients(
@@ -195,64 +317,11 @@ class ExplicitBackward:
         :param kappa: Huber threshold
         :return: The loss (a scalar tensor)
         """
-        batch_size, n_tau = taus.shape
-        n_target_tau = target_quantiles.shape[1]
-        forward = self._forward(obs, taus)
-        quantiles, head_activations, torso_activations = forward.quantiles, forward.head_activations, forward.torso_activations
-        tau_embedding = forward.tau_embedding
-        index = actions.long().view(-1, 1).repeat_interleave(n_tau, dim=0)  # (batch_size * n_tau, 1)
-        current = quantiles.gather(1, index).view(batch_size, n_tau)  # θ_i, (batch_size, n_tau)
-
-        difference = current.unsqueeze(-1) - target_quantiles.unsqueeze(1)  # θ_i − y_j, (batch_size, n_tau, n_target)
-        tau = taus.unsqueeze(-1)  # (batch_size, n_tau, 1)
-        weight = th.where(difference > 0, 1.0 - tau, tau)  # |τ_i − 1{y_j < θ_i}|
-        scale = 1.0 / (kappa * n_target_tau * batch_size)
-        huber = th.nn.functional.huber_loss(difference, th.zeros_like(difference), reduction="none", delta=kappa)
-        loss = (weight * huber).sum() * scale
-        current_grad = (weight * difference.clamp(-kappa, kappa)).sum(dim=-1).mul_(scale)  # (batch_size, n_tau)
-
-        # Head: only the taken action's output has a gradient
-        grad = th.zeros_like(quantiles).scatter_(1, index, current_grad.view(-1, 1))  # (batch_size * n_tau, n_actions)
-        last = self.head[-1]
-        self._write_gradients(last, grad, head_activations[-1])
-        grad = grad @ last.weight  # (batch_size * n_tau, width)
-        for layer, layer_input, output in reversed(
-            list(zip(self.head[:-1], head_activations[:-1], head_activations[1:], strict=True))
-        ):
-            grad = _threshold_backward(grad, output, 0.0)
-            self._write_gradients(layer, grad, layer_input)
-            grad = grad @ layer.weight
-        # Hadamard product ψ(s) ⊙ φ(τ)
-        grad = grad.view(batch_size, n_tau, -1)  # (batch_size, n_tau, embedding_dim)
-        state_embedding = torso_activations[-1]
-        state_grad = (grad * tau_embedding.view(batch_size, n_tau, -1)).sum(dim=1)  # (batch_size, embedding_dim)
-        tau_grad = grad.mul_(state_embedding.unsqueeze(1)).view(batch_size * n_tau, -1)  # in place: one buffer less
-        tau_grad = _threshold_backward(tau_grad, tau_embedding, 0.0)
-        self._write_gradients(self.tau_embedding, tau_grad, forward.cos)
-        # Torso, then the encoders (the first layer that reads the observation needs no input gradient)
-        grad = state_grad
-        for position in range(len(self.torso) - 1, -1, -1):
-            layer = self.torso[position]
-            grad = _threshold_backward(grad, torso_activations[position + 1], 0.0)
-            self._write_gradients(layer, grad, torso_activations[position])
-            if position > 0 or self.encoders:
-                grad = grad @ layer.weight
-        if self.encoders:
-            widths = [layer.out_features for layer in self.encoders]
-            for layer, layer_input, output, part in zip(
-                self.encoders, forward.encoder_inputs, forward.encoder_outputs, grad.split(widths, dim=1), strict=True
-            ):
-                part = _threshold_backward(part, output, 0.0)
-                self._write_gradients(layer, part, layer_input)
+        loss, gradients = self._run("loss", self._features(obs), actions, taus, target_quantiles, float(kappa))
+        for layer, (weight_grad, bias_grad) in zip(self.layers, gradients, strict=True):
+            for parameter, grad in ((layer.weight, weight_grad), (layer.bias, bias_grad)):
+                if parameter.grad is None:
+                    parameter.grad = grad
+                else:  # in place: the learner process's flat parameters keep their gradients as views of one tensor
+                    parameter.grad.copy_(grad)
         return loss
-
-    @staticmethod
-    def _write_gradients(layer: nn.Linear, output_grad: th.Tensor, layer_input: th.Tensor) -> None:
-        """``W.grad = output_gradᵀ · input``, ``b.grad = Σ_rows output_grad``, written in place."""
-        weight, bias = layer.weight, layer.bias
-        if weight.grad is None:
-            weight.grad = th.empty_like(weight)
-        if bias.grad is None:
-            bias.grad = th.empty_like(bias)
-        th.mm(output_grad.t(), layer_input, out=weight.grad)
-        th.sum(output_grad, dim=0, out=bias.grad)

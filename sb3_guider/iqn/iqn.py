@@ -104,6 +104,9 @@ class IQN(OffPolicyAlgorithm):
         :mod:`sb3_guider.iqn.explicit_backward` (the same gradients as autograd, in less time: README, Performance)
         where the network is one it covers (the default networks of ``MlpPolicy`` and ``MultiRobotPolicy``);
         other networks, and ``False``, train through autograd.
+    :param compile_update: With ``explicit_backward``, run its passes through ``torch.compile`` (needs a C++ compiler;
+        ~10 s of compiling at the first update of each process, then a faster update; falls back to eager with a
+        warning if compiling fails)
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
@@ -157,6 +160,7 @@ class IQN(OffPolicyAlgorithm):
         log_uncertainty: bool = False,
         learner_process: bool = False,
         explicit_backward: bool = True,
+        compile_update: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -223,6 +227,7 @@ class IQN(OffPolicyAlgorithm):
         self.learner_process = learner_process
         self._learner: LearnerProcess | None = None
         self.explicit_backward = explicit_backward
+        self.compile_update = compile_update
         # train_freq in transitions (None: SB3 semantics) and the user's gradient_steps, converted in _setup_model()
         self.train_freq_transitions = train_freq_transitions
         self.gradient_steps_per_update = gradient_steps
@@ -555,13 +560,15 @@ class IQN(OffPolicyAlgorithm):
         if not self.explicit_backward:
             return None
         networks = (self.quantile_net, self.quantile_net_target)
+        compile_update = self.compile_update
         cached = getattr(self, "_explicit_cache", None)
-        if cached is None or cached[0][0] is not networks[0] or cached[0][1] is not networks[1]:
-            online, target = explicit_backward_for(networks[0]), explicit_backward_for(networks[1])
+        if cached is None or cached[0] != (*networks, compile_update):
+            online = explicit_backward_for(networks[0], compile=compile_update)
+            target = explicit_backward_for(networks[1], compile=compile_update)
             passes = (
                 (online, target) if isinstance(online, ExplicitBackward) and isinstance(target, ExplicitBackward) else None
             )
-            self._explicit_cache = (networks, passes)
+            self._explicit_cache = ((*networks, compile_update), passes)
         return self._explicit_cache[1]
 
     def _optimized_parameters(self) -> list[th.nn.Parameter]:

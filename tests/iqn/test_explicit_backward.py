@@ -10,7 +10,12 @@ from torch import nn
 from sb3_guider import MultiRobotReplayBuffer
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
-from sb3_guider.iqn.explicit_backward import ExplicitBackward, explicit_backward_for
+from sb3_guider.iqn.explicit_backward import (
+    ExplicitBackward,
+    _loss_and_gradients,
+    _quantiles,
+    explicit_backward_for,
+)
 from sb3_guider.iqn.utils import quantile_huber_loss
 from tests.iqn.test_iqn import multi_robot_venv
 
@@ -172,3 +177,45 @@ def test_a_layer_without_bias_is_not_covered():
     model = _cartpole_model()
     model.quantile_net.head[0].weight.requires_grad_(False)
     assert "does not require a gradient" in explicit_backward_for(model.quantile_net)
+
+
+def _has_c_compiler():
+    import shutil
+
+    return any(shutil.which(name) for name in ("cc", "gcc", "clang"))
+
+
+@pytest.mark.skipif(not _has_c_compiler(), reason="torch.compile needs a C++ compiler")
+def test_compiled_passes_equal_the_eager_ones():
+    model = _fill(_multi_robot_model())
+    eager = explicit_backward_for(model.quantile_net)
+    compiled = explicit_backward_for(model.quantile_net, compile=True)
+    data = model.replay_buffer.sample(16)
+    taus = th.rand(16, 8)
+    target = 3 * th.randn(16, 8)
+    expected_loss = eager.loss_and_gradients(data.observations, data.actions, taus, target, 1.0)
+    expected = [p.grad.clone() for p in model.quantile_net.parameters()]
+    loss = compiled.loss_and_gradients(data.observations, data.actions, taus, target, 1.0)
+    quantiles = compiled.quantiles(data.observations, taus)
+    assert compiled._passes["loss"] is not _loss_and_gradients  # compiled, no fallback to eager
+    assert compiled._passes["quantiles"] is not _quantiles
+    th.testing.assert_close(loss, expected_loss, rtol=1e-5, atol=1e-6)
+    for parameter, grad in zip(model.quantile_net.parameters(), expected, strict=True):
+        th.testing.assert_close(parameter.grad, grad, rtol=1e-4, atol=1e-6)
+    th.testing.assert_close(quantiles, eager.quantiles(data.observations, taus), rtol=1e-5, atol=1e-5)
+
+
+def test_a_pass_that_fails_to_compile_warns_and_runs_eagerly(monkeypatch):
+    def broken_compile(function, **kwargs):
+        def fails(*args):
+            raise RuntimeError("no C++ compiler found")
+
+        return fails
+
+    monkeypatch.setattr(th, "compile", broken_compile)
+    model = _fill(_multi_robot_model(compile_update=True))
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    before = [p.detach().clone() for p in model.quantile_net.parameters()]
+    with pytest.warns(UserWarning, match="torch.compile of the IQN update failed.*no C.. compiler found"):
+        model.train(gradient_steps=2, batch_size=8)
+    assert all(not th.equal(a, b) for a, b in zip(before, model.quantile_net.parameters(), strict=True))
