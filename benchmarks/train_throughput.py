@@ -8,7 +8,8 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
   ``gemm_floor_ms`` is the time of the matrix products alone of one IQN step (online and target forward, backward),
   each product timed here on random tensors of its shape: no implementation of this network on this CPU in float32
   can do a step faster. ``IQN_autograd`` is the same IQN with ``explicit_backward=False`` (the update through
-  autograd instead of :mod:`sb3_guider.iqn.explicit_backward`). The reference (Lin et al.'s ``Agent.train()``) is
+  autograd instead of :mod:`sb3_guider.iqn.explicit_backward`), ``IQN_compiled`` with ``compile_update=True``
+  (its passes through ``torch.compile``; compiled before the timing). The reference (Lin et al.'s ``Agent.train()``) is
   *documented*: 4.40 ms at batch 32 on one thread of this machine (``shared/docs/reference_lin_stack.md`` §8c), not
   measured by this script.
 - ``decision_ms``: one deterministic ``predict`` (K = 32 fractions) for a batch of 1 and of 12 robots; the
@@ -18,7 +19,8 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
   transitions), IQN vs QR-DQN on the same env and settings, after the warm-up.
 - ``IQN_learner_process``: the same IQN with ``learner_process=True`` (updates in a second process, overlapped with
   acting: two cores), at its steady rate; ``learner_process_start_up_s`` is what each ``learn()`` call spends
-  starting that process (see :func:`learn_rate`).
+  starting that process (see :func:`learn_rate`); ``IQN_learner_process_compiled`` adds ``compile_update=True``
+  (its start-up includes the learner's compiling, ``learner_process_compiled_start_up_s``).
 - ``cartpole_learn``: env steps per second of ``learn()`` on CartPole-v1 (train_freq 4, batch 32), in two pairings:
   ``small`` (IQN torso [64] + head [64], N = N' = 8, K = 32 vs QR-DQN [64, 64] with 8 quantiles) and ``wide`` (the
   issue's baseline, QR-DQN [256, 256] with 32 quantiles, vs IQN [256] + [256] with N = N' = 8 and with
@@ -79,7 +81,8 @@ def multi_robot_models(seed: int) -> dict[str, OffPolicyAlgorithm]:
     )
     qrdqn_kwargs = dict(features_extractor_class=MultiRobotExtractor, net_arch=[156, 156], n_quantiles=N_QUANTILES)
     qrdqn = QRDQN("MlpPolicy", venv, policy_kwargs=qrdqn_kwargs, max_grad_norm=0.5, **common)
-    return {"IQN": iqn, "IQN_autograd": autograd, "QRDQN": qrdqn}
+    compiled = IQN("MultiRobotPolicy", venv, n_tau_train=N_QUANTILES, n_tau_target=N_QUANTILES, compile_update=True, **common)
+    return {"IQN": iqn, "IQN_autograd": autograd, "IQN_compiled": compiled, "QRDQN": qrdqn}
 
 
 def _time_ms(fn: Any, repeats: int) -> float:
@@ -160,7 +163,12 @@ def maritime_learn_steps_per_s(algo: str, vec_env_steps: int, seed: int) -> tupl
     )  # fmt: skip
     if algo.startswith("IQN"):
         model: OffPolicyAlgorithm = IQN(
-            "MultiRobotPolicy", venv, train_freq=20, learner_process=algo == "IQN_learner_process", **common
+            "MultiRobotPolicy",
+            venv,
+            train_freq=20,
+            learner_process="learner_process" in algo,
+            compile_update=algo.endswith("compiled"),
+            **common,
         )
     else:  # QR-DQN counts train_freq in VecEnv steps: 1 step of 21 transitions, as IQN's 20 transitions rounds to
         kwargs = dict(features_extractor_class=MultiRobotExtractor, net_arch=[156, 156], n_quantiles=N_QUANTILES)
@@ -232,20 +240,28 @@ def main() -> None:
     result["gemm_floor_ms"] = {str(b): round(gemm_floor_ms(iqn.quantile_net, b, N_QUANTILES), 3) for b in args.batch_sizes}
     result["decision_ms"] = {str(n): round(decision_ms(iqn, n, 20 * args.updates), 3) for n in (1, 12)}
 
-    maritime_runs: dict[str, list[float]] = {"IQN": [], "IQN_learner_process": [], "QRDQN": []}
+    maritime_runs: dict[str, list[float]] = {
+        "IQN": [],
+        "IQN_learner_process": [],
+        "IQN_learner_process_compiled": [],
+        "QRDQN": [],
+    }
     cartpole: dict[str, dict[str, list[float]]] = {}
     start_up_s: list[float] = []
+    compiled_start_up_s: list[float] = []
     for _ in range(args.repeats):
         for name in maritime_runs:
             rate, start_up = maritime_learn_steps_per_s(name, args.maritime_steps, args.seed)
             maritime_runs[name].append(rate)
             start_up_s += [start_up] if name == "IQN_learner_process" else []
+            compiled_start_up_s += [start_up] if name == "IQN_learner_process_compiled" else []
         for pairing, makers in cartpole_models(args.seed).items():
             for name, make in makers.items():
                 rate, _ = learn_steps_per_s(make, args.learn_steps)
                 cartpole.setdefault(pairing, {}).setdefault(name, []).append(rate)
     result["maritime_learn_steps_per_s"] = {name: round(float(np.median(v)), 1) for name, v in maritime_runs.items()}
     result["learner_process_start_up_s"] = round(float(np.median(start_up_s)), 2)
+    result["learner_process_compiled_start_up_s"] = round(float(np.median(compiled_start_up_s)), 2)
     maritime = result["maritime_learn_steps_per_s"]
     result["cartpole_learn_steps_per_s"] = {
         pairing: {name: round(float(np.median(v)), 1) for name, v in runs.items()} for pairing, runs in cartpole.items()
@@ -255,6 +271,9 @@ def main() -> None:
         "maritime_learn_iqn_vs_qrdqn": round(maritime["IQN"] / maritime["QRDQN"], 3),
         "maritime_learn_iqn_learner_process_vs_qrdqn": round(maritime["IQN_learner_process"] / maritime["QRDQN"], 3),
         "maritime_learn_iqn_learner_process_vs_iqn": round(maritime["IQN_learner_process"] / maritime["IQN"], 3),
+        "maritime_learn_iqn_learner_process_compiled_vs_qrdqn": round(
+            maritime["IQN_learner_process_compiled"] / maritime["QRDQN"], 3
+        ),
         "cartpole_small_iqn_vs_qrdqn": round(cp["small"]["IQN"] / cp["small"]["QRDQN"], 3),
         "cartpole_small_iqn_learner_process_vs_qrdqn": round(cp["small"]["IQN_learner_process"] / cp["small"]["QRDQN"], 3),
         "cartpole_wide_iqn_vs_qrdqn": round(cp["wide"]["IQN"] / cp["wide"]["QRDQN"], 3),
@@ -276,6 +295,13 @@ def main() -> None:
         result["ratios"]["grad_step_b32_iqn_vs_gemm_floor"] = round(iqn_b32 / result["gemm_floor_ms"]["32"], 3)
         result["ratios"]["grad_step_b32_autograd_vs_explicit_backward"] = round(
             result["grad_step_ms"]["IQN_autograd"]["32"] / iqn_b32, 3
+        )
+        compiled_b32 = result["grad_step_ms"]["IQN_compiled"]["32"]
+        result["ratios"]["grad_step_b32_reference_documented_vs_iqn_compiled"] = round(
+            REFERENCE_GRAD_STEP_MS_B32 / compiled_b32, 3
+        )
+        result["ratios"]["grad_step_b32_autograd_vs_iqn_compiled"] = round(
+            result["grad_step_ms"]["IQN_autograd"]["32"] / compiled_b32, 3
         )
     result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     print(json.dumps(result, indent=2))

@@ -2,13 +2,14 @@
 The IQN update of a ReLU quantile network with its backward pass written out (``IQN(..., explicit_backward=True)``).
 
 A batch-32 update of Lin et al.'s network is ~90 M multiply-adds in a dozen matrix products, which one CPU core does
-in ~1.3-1.5 ms; through autograd the update took ~3.5-4 ms, the rest being the dispatch of some hundred small
-operators, autograd's graph and the elementwise work around the products. :class:`ExplicitBackward` runs the same
-arithmetic without autograd: one ``addmm`` + in-place ReLU per layer forward, and per layer backward the ReLU mask
-(``threshold_backward``, the operator autograd itself uses), the weight gradient and the bias gradient written straight
-into the parameters' ``.grad`` (``out=``), and the input gradient. The quantile Huber loss's gradient with respect to
-the chosen quantiles is the closed form ``Σ_j w_ij · clamp(θ_i − y_j, −κ, κ) / (κ N' B)``. The gradients equal
-autograd's (same products in the same order; ``tests/iqn/test_explicit_backward.py`` compares them).
+in ~1.3-1.6 ms; through autograd the update took ~3.5-4.5 ms, the rest being the dispatch of some hundred small
+operators, autograd's graph and the elementwise work around the products. The passes here do the same arithmetic
+without autograd: forward, one ``addmm`` + in-place ReLU per layer, keeping the activations; backward, per layer the
+ReLU mask (``threshold_backward``, the operator autograd itself uses), the weight gradient ``gradᵀ · input``, the bias
+gradient and the input gradient ``grad · W``. The quantile Huber loss's gradient with respect to the chosen quantiles
+is the closed form ``Σ_j w_ij · clamp(θ_i − y_j, −κ, κ) / (κ N' B)``. The gradients equal autograd's (the same
+products; ``tests/iqn/test_explicit_backward.py`` compares them, and 200 updates of both came out bit-identical on
+the development machine).
 
 It covers the networks the policies build by default: an :class:`~sb3_guider.iqn.policies.ImplicitQuantileNetwork`
 whose features extractor is :class:`~sb3_guider.iqn.policies.MultiRobotExtractor` (ReLU encoders) or SB3's
