@@ -128,11 +128,17 @@ def _linear_relu(layer: tuple[th.Tensor, th.Tensor], x: th.Tensor) -> th.Tensor:
 
 
 def _forward(
-    shape: _Shape, weights: Weights, features: th.Tensor, taus: th.Tensor, cos_frequencies: th.Tensor
+    shape: _Shape,
+    weights: Weights,
+    features: th.Tensor,
+    taus: th.Tensor,
+    cos_frequencies: th.Tensor,
+    keep_activations: bool = True,
 ) -> _ForwardPass:
     """
     The quantiles of ``features`` (the preprocessed, flattened observations) at ``taus`` ``(batch_size, n_tau)``, with
-    every activation the backward pass needs.
+    every activation the backward pass needs (only the last of each part without ``keep_activations``: a forward
+    pass alone then frees each activation once the next layer has read it, as a module forward under no_grad does).
     """
     batch_size, n_tau = taus.shape
     n_encoders = len(shape.encoder_sizes)
@@ -144,7 +150,8 @@ def _forward(
         inputs, encoded = [features], []
     torso_activations = [features]
     for layer in weights[n_encoders : n_encoders + shape.n_torso]:
-        torso_activations.append(_linear_relu(layer, torso_activations[-1]))
+        output = _linear_relu(layer, torso_activations[-1])
+        torso_activations = [*torso_activations, output] if keep_activations else [output]
     state_embedding = torso_activations[-1]  # (batch_size, embedding_dim)
     cos = th.cos(taus.unsqueeze(-1) * cos_frequencies).view(batch_size * n_tau, -1)  # (batch_size * n_tau, n_cos)
     tau_embedding = _linear_relu(weights[n_encoders + shape.n_torso], cos)  # (batch_size * n_tau, embedding_dim)
@@ -152,7 +159,8 @@ def _forward(
     head_activations = [hidden.view(batch_size * n_tau, -1)]
     head = weights[len(weights) - shape.n_head :]
     for layer in head[:-1]:
-        head_activations.append(_linear_relu(layer, head_activations[-1]))
+        output = _linear_relu(layer, head_activations[-1])
+        head_activations = [*head_activations, output] if keep_activations else [output]
     weight, bias = head[-1]
     quantiles = th.addmm(bias, head_activations[-1], weight.t())  # (batch_size * n_tau, n_actions)
     return _ForwardPass(quantiles, inputs, encoded, torso_activations, cos, tau_embedding, head_activations)
@@ -160,7 +168,8 @@ def _forward(
 
 def _quantiles(shape: _Shape, weights: Weights, features: th.Tensor, taus: th.Tensor, cos_frequencies: th.Tensor) -> th.Tensor:
     batch_size, n_tau = taus.shape
-    return _forward(shape, weights, features, taus, cos_frequencies).quantiles.view(batch_size, n_tau, -1)
+    forward = _forward(shape, weights, features, taus, cos_frequencies, keep_activations=False)
+    return forward.quantiles.view(batch_size, n_tau, -1)
 
 
 def _layer_gradients(output_grad: th.Tensor, layer_input: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
