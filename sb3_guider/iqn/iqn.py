@@ -374,7 +374,7 @@ class IQN(OffPolicyAlgorithm):
         # Update learning rate according to schedule
         self._update_learning_rate(self.policy.optimizer)
 
-        passes = self._explicit_passes()
+        passes = self._explicit_passes(check_layers=True)
         losses = []
         for _ in range(gradient_steps):
             # Sample replay buffer
@@ -393,7 +393,6 @@ class IQN(OffPolicyAlgorithm):
                 loss = passes[0].loss_and_gradients(
                     replay_data.observations, replay_data.actions, taus, target_quantiles, self.huber_kappa
                 )
-                losses.append(loss.item())
             else:
                 current_quantiles = self.quantile_net(replay_data.observations, taus)  # (batch_size, n_tau_train, n_actions)
                 actions = replay_data.actions.long().view(-1, 1, 1).expand(n_samples, self.n_tau_train, 1)
@@ -401,10 +400,9 @@ class IQN(OffPolicyAlgorithm):
 
                 # Sum over the online fractions, mean over the target fractions and the batch
                 loss = quantile_huber_loss(current_quantiles, target_quantiles, taus, kappa=self.huber_kappa)
-                losses.append(loss.item())
-
                 self.policy.optimizer.zero_grad()
                 loss.backward()
+            losses.append(loss.item())
             # Clip gradient norm
             if self.max_grad_norm is not None:
                 th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
@@ -555,21 +553,26 @@ class IQN(OffPolicyAlgorithm):
         self.policy_kwargs = {**self.policy_kwargs, "alpha": self.policy.alpha}
         super().save(path, exclude, include)
 
-    def _explicit_passes(self) -> tuple[ExplicitBackward, ExplicitBackward] | None:
-        """The online and target networks' :class:`ExplicitBackward`, cached per network; None to use autograd."""
+    def _explicit_passes(self, check_layers: bool = False) -> tuple[ExplicitBackward, ExplicitBackward] | None:
+        """
+        The online and target networks' :class:`ExplicitBackward`, or None to train through autograd; cached per
+        network object.
+
+        :param check_layers: Also rebuild them if a layer inside a network was replaced (listing the parameters costs
+            ~20 us, so ``train()`` checks once per round, not at every step)
+        """
         if not self.explicit_backward:
             return None
         networks = (self.quantile_net, self.quantile_net_target)
-        compile_update = self.compile_update
+        key = (*networks, self.compile_update)
         cached = getattr(self, "_explicit_cache", None)
-        if cached is None or cached[0] != (*networks, compile_update):
-            online = explicit_backward_for(networks[0], compile=compile_update)
-            target = explicit_backward_for(networks[1], compile=compile_update)
-            passes = (
-                (online, target) if isinstance(online, ExplicitBackward) and isinstance(target, ExplicitBackward) else None
-            )
-            self._explicit_cache = ((*networks, compile_update), passes)
-        return self._explicit_cache[1]
+        if cached is not None and cached[0] == key and not (check_layers and cached[1] != _parameter_ids(networks)):
+            return cached[2]
+        online = explicit_backward_for(networks[0], compile=self.compile_update)
+        target = explicit_backward_for(networks[1], compile=self.compile_update)
+        passes = (online, target) if isinstance(online, ExplicitBackward) and isinstance(target, ExplicitBackward) else None
+        self._explicit_cache = (key, _parameter_ids(networks), passes)
+        return passes
 
     def _optimized_parameters(self) -> list[th.nn.Parameter]:
         """The optimizer's parameters: the online network only (the target's have no gradient to clip), cached."""
@@ -593,6 +596,10 @@ class IQN(OffPolicyAlgorithm):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]
         return state_dicts, []
+
+
+def _parameter_ids(networks: Iterable[th.nn.Module]) -> tuple[int, ...]:
+    return tuple(id(parameter) for network in networks for parameter in network.parameters())
 
 
 def _transitions_of(train_freq: int | tuple[int, str] | TrainFreq) -> int | None:

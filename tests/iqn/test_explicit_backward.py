@@ -146,6 +146,13 @@ def test_the_cache_follows_a_new_network():
     model.quantile_net_target = copy.deepcopy(model.quantile_net_target)
     second = model._explicit_passes()
     assert second is not None and second[1].net is model.quantile_net_target
+    # A layer replaced inside the network: train() notices at its next round (it checks the parameters once a round)
+    model.quantile_net.head[0] = nn.Linear(312, 156, bias=False)
+    assert model._explicit_passes() is second  # per step: no check
+    _fill(model).set_logger(Logger(folder=None, output_formats=[]))
+    model.train(gradient_steps=1, batch_size=8)
+    assert model._explicit_passes() is None  # the new layer has no bias: autograd trains it
+    assert model.quantile_net.head[0].weight.grad is not None
 
 
 @pytest.mark.parametrize(
