@@ -237,6 +237,9 @@ def _loss_and_gradients(
     return loss, gradients
 
 
+_EAGER_PASSES: dict[str, Callable[..., Any]] = {"quantiles": _quantiles, "loss": _loss_and_gradients}
+
+
 class ExplicitBackward:
     """
     Forward pass (no autograd) and hand-written backward pass of one :class:`ImplicitQuantileNetwork` of ReLU layers.
@@ -268,24 +271,19 @@ class ExplicitBackward:
         encoder_sizes = tuple(extractor.sizes) if isinstance(extractor, MultiRobotExtractor) else ()
         self.shape = _Shape(encoder_sizes, len(torso), len(head))
         self.layers = [*encoders, *torso, tau_embedding, *head]
-        self.parameters = [p for layer in self.layers for p in (layer.weight, layer.bias)]
         self.compile = compile
-        self._passes: dict[str, Callable[..., Any]] = {"quantiles": _quantiles, "loss": _loss_and_gradients}
-        if compile:
-            self._passes = {name: th.compile(fn, dynamic=False) for name, fn in self._passes.items()}
+        self._passes = {name: th.compile(fn, dynamic=False) if compile else fn for name, fn in _EAGER_PASSES.items()}
 
     def _run(self, name: str, *args: Any) -> Any:
         """A pass, compiled if asked; a pass that fails to compile warns and runs eagerly from then on."""
         weights = [(layer.weight.detach(), layer.bias.detach()) for layer in self.layers]
         cos_frequencies = self.net.cos_frequencies
         function = self._passes[name]
-        if not self.compile:
-            return function(self.shape, weights, *args, cos_frequencies)
         try:
             return function(self.shape, weights, *args, cos_frequencies)
         except Exception as error:  # torch.compile's failures (no C++ compiler, an unsupported build) vary by platform
-            eager: Callable[..., Any] = _quantiles if name == "quantiles" else _loss_and_gradients
-            if function is eager:
+            eager = _EAGER_PASSES[name]
+            if function is eager:  # not a compile failure
                 raise
             warnings.warn(f"torch.compile of the IQN update failed, running it eagerly: {error}", stacklevel=3)
             self._passes[name] = eager

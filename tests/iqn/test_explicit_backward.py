@@ -17,15 +17,7 @@ from sb3_guider.iqn.explicit_backward import (
     explicit_backward_for,
 )
 from sb3_guider.iqn.utils import quantile_huber_loss
-from tests.iqn.test_iqn import multi_robot_venv
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+from tests.iqn.test_iqn import _one_thread, multi_robot_venv  # noqa: F401  (_one_thread: an autouse fixture)
 
 
 def _cartpole_model(**policy_kwargs):
