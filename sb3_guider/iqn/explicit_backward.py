@@ -247,7 +247,8 @@ class ExplicitBackward:
 
     Both passes are pure functions of the layers' tensors, so ``compile=True`` can hand them to ``torch.compile``
     (Inductor fuses the elementwise work between the matrix products into a few loops); that needs a C++ compiler and
-    ~10 s at the first update. If compiling fails, a warning says why and the passes run eagerly.
+    a few seconds at the first update (7.9 s on the development machine). If compiling fails, a warning says why and
+    the passes run eagerly.
 
     :param net: The network
     :param encoders: ``MultiRobotExtractor``'s entity encoders (empty for ``FlattenExtractor``)
@@ -271,7 +272,6 @@ class ExplicitBackward:
         encoder_sizes = tuple(extractor.sizes) if isinstance(extractor, MultiRobotExtractor) else ()
         self.shape = _Shape(encoder_sizes, len(torso), len(head))
         self.layers = [*encoders, *torso, tau_embedding, *head]
-        self.compile = compile
         self._passes = {name: th.compile(fn, dynamic=False) if compile else fn for name, fn in _EAGER_PASSES.items()}
 
     def _run(self, name: str, *args: Any) -> Any:

@@ -1,4 +1,5 @@
 import copy
+import shutil
 
 import numpy as np
 import pytest
@@ -179,8 +180,6 @@ def test_a_layer_without_bias_is_not_covered():
 
 
 def _has_c_compiler():
-    import shutil
-
     return any(shutil.which(name) for name in ("cc", "gcc", "clang"))
 
 
