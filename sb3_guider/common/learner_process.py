@@ -276,6 +276,8 @@ class _FlatParameters:
 
     @staticmethod
     def applies(model: IQN) -> bool:
+        if model._compiled_update_state(model._explicit_passes()) is not None:
+            return False  # the compiled update clips and steps Adam itself, on the per-parameter layout
         optimizer = model.policy.optimizer
         parameters = _parameters(model)
         if type(optimizer) is not th.optim.Adam or len(optimizer.param_groups) != 1:

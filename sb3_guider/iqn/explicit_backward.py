@@ -31,6 +31,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
 from sb3_guider.iqn.policies import ImplicitQuantileNetwork, MultiRobotExtractor, _batch_size
+from sb3_guider.iqn.utils import td_targets
 
 _threshold_backward = th.ops.aten.threshold_backward  # grad · (output > 0): ReLU's backward from its output
 
@@ -108,6 +109,15 @@ class _Shape(NamedTuple):
 
 
 Weights = list[tuple[th.Tensor, th.Tensor]]  # (weight, bias) of every Linear: encoders, torso, fraction embedding, head
+
+
+class UpdateSettings(NamedTuple):
+    """The settings of IQN's update that :meth:`ExplicitBackward.update` reads (constants of a compiled update)."""
+
+    kappa: float
+    n_tau_target: int
+    target_mode: str  # "per_tau_max" or "greedy" (see :func:`~sb3_guider.iqn.utils.td_targets`)
+    max_grad_norm: float | None
 
 
 class _ForwardPass(NamedTuple):
@@ -237,7 +247,126 @@ def _loss_and_gradients(
     return loss, gradients
 
 
-_EAGER_PASSES: dict[str, Callable[..., Any]] = {"quantiles": _quantiles, "loss": _loss_and_gradients}
+class AdamState(NamedTuple):
+    """
+    ``th.optim.Adam``'s state for the (weight, bias) pair of every layer, as the optimizer holds it (the tensors are
+    its own, updated in place), and its settings.
+    """
+
+    exp_avgs: Weights
+    exp_avg_sqs: Weights
+    steps: list[th.Tensor]  # one 0-d step count per parameter, all equal
+    lr: float
+    betas: tuple[float, float]
+    eps: float
+
+    def step_scalars(self) -> th.Tensor:
+        """
+        ``(lr / (1 − β1^t), sqrt(1 − β2^t))`` for the coming step ``t``, computed as ``th.optim.Adam`` does (in
+        Python floats). A tensor, so that neither the step count nor a learning-rate schedule recompiles the
+        update, and computed here because inside the compiled update the powers would be recomputed for every
+        16 elements of every parameter.
+        """
+        step = float(self.steps[0]) + 1
+        beta1, beta2 = self.betas
+        return th.tensor([self.lr / (1 - beta1**step), (1 - beta2**step) ** 0.5], dtype=th.float32)
+
+
+def adam_state_for(optimizer: th.optim.Optimizer, layers: list[nn.Linear]) -> AdamState | str:
+    """
+    The state of ``optimizer`` for ``layers``, creating it as Adam does at its first step, or a sentence saying why
+    :func:`_clip_and_adam` would not do what ``optimizer.step()`` does.
+
+    :param optimizer: The online network's optimizer
+    :param layers: The online network's layers (:attr:`ExplicitBackward.layers`)
+    """
+    if type(optimizer) is not th.optim.Adam:
+        return f"the optimizer is {type(optimizer).__name__}, not Adam"
+    if len(optimizer.param_groups) != 1:
+        return "the optimizer has more than one parameter group"
+    group = optimizer.param_groups[0]
+    parameters = [parameter for layer in layers for parameter in (layer.weight, layer.bias)]
+    if len(group["params"]) != len(parameters) or {id(p) for p in group["params"]} != {id(p) for p in parameters}:
+        return "the optimizer's parameters are not the online network's"
+    options = [key for key in ("weight_decay", "amsgrad", "maximize", "differentiable") if group[key]]
+    if options:
+        return f"the optimizer sets {', '.join(options)}"
+    states = [optimizer.state[parameter] for parameter in parameters]
+    if not any(states):  # Adam's first step creates its state
+        step_device = None if group["fused"] or group["capturable"] else "cpu"  # where th.optim.Adam keeps it
+        for parameter, state in zip(parameters, states, strict=True):
+            state["step"] = th.zeros((), dtype=th.float32, device=step_device or parameter.device)
+            state["exp_avg"] = th.zeros_like(parameter, memory_format=th.preserve_format)
+            state["exp_avg_sq"] = th.zeros_like(parameter, memory_format=th.preserve_format)
+    if not all(state.keys() == {"step", "exp_avg", "exp_avg_sq"} for state in states):
+        return "the optimizer's state is not Adam's for every parameter"
+    if len({float(state["step"]) for state in states}) != 1:
+        return "the optimizer's parameters have taken different numbers of steps"
+    moments = [[state[key] for state in states] for key in ("exp_avg", "exp_avg_sq")]
+    return AdamState(
+        exp_avgs=list(zip(moments[0][::2], moments[0][1::2], strict=True)),
+        exp_avg_sqs=list(zip(moments[1][::2], moments[1][1::2], strict=True)),
+        steps=[state["step"] for state in states],
+        lr=float(group["lr"]),
+        betas=(float(group["betas"][0]), float(group["betas"][1])),
+        eps=float(group["eps"]),
+    )
+
+
+def _clip_and_adam(
+    weights: Weights, gradients: Weights, adam: AdamState, step_scalars: th.Tensor, max_grad_norm: float | None
+) -> None:
+    """
+    ``clip_grad_norm_(max_grad_norm)`` then ``th.optim.Adam.step()`` (no weight decay, no AMSGrad), in place on the
+    weights and ``adam``'s tensors: the formulas of ``th.optim.Adam``'s single-tensor loop.
+
+    :param step_scalars: :meth:`AdamState.step_scalars`
+    """
+    parameters = [tensor for pair in weights for tensor in pair]
+    grads = [tensor for pair in gradients for tensor in pair]
+    if max_grad_norm is not None:
+        total_norm = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(grad) for grad in grads]))
+        coefficient = th.clamp(max_grad_norm / (total_norm + 1e-6), max=1.0)
+        grads = [grad * coefficient for grad in grads]
+    for step in adam.steps:
+        step.add_(1)
+    beta1, beta2 = adam.betas
+    step_size, bias_correction2_sqrt = step_scalars[0], step_scalars[1]
+    exp_avgs = [tensor for pair in adam.exp_avgs for tensor in pair]
+    exp_avg_sqs = [tensor for pair in adam.exp_avg_sqs for tensor in pair]
+    for parameter, grad, exp_avg, exp_avg_sq in zip(parameters, grads, exp_avgs, exp_avg_sqs, strict=True):
+        exp_avg.lerp_(grad, 1 - beta1)
+        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        denominator = exp_avg_sq.sqrt() / bias_correction2_sqrt + adam.eps
+        parameter.sub_(step_size * exp_avg / denominator)
+
+
+def _update(
+    shape: _Shape,
+    weights: Weights,
+    features: th.Tensor,
+    actions: th.Tensor,
+    taus: th.Tensor,
+    target_weights: Weights,
+    next_features: th.Tensor,
+    target_taus: th.Tensor,
+    rewards: th.Tensor,
+    dones: th.Tensor,
+    discounts: th.Tensor | float,
+    settings: UpdateSettings,
+    adam: AdamState,
+    step_scalars: th.Tensor,
+    cos_frequencies: th.Tensor,
+) -> th.Tensor:
+    """One whole gradient step of :meth:`ExplicitBackward.update`; returns the loss."""
+    next_quantiles = _quantiles(shape, target_weights, next_features, target_taus, cos_frequencies)
+    targets = td_targets(next_quantiles, rewards, dones, discounts, settings.n_tau_target, settings.target_mode)
+    loss, gradients = _loss_and_gradients(shape, weights, features, actions, taus, targets, settings.kappa, cos_frequencies)
+    _clip_and_adam(weights, gradients, adam, step_scalars, settings.max_grad_norm)
+    return loss
+
+
+_EAGER_PASSES: dict[str, Callable[..., Any]] = {"quantiles": _quantiles, "loss": _loss_and_gradients, "update": _update}
 
 
 class ExplicitBackward:
@@ -272,11 +401,19 @@ class ExplicitBackward:
         encoder_sizes = tuple(extractor.sizes) if isinstance(extractor, MultiRobotExtractor) else ()
         self.shape = _Shape(encoder_sizes, len(torso), len(head))
         self.layers = [*encoders, *torso, tau_embedding, *head]
-        self._passes = {name: th.compile(fn, dynamic=False) if compile else fn for name, fn in _EAGER_PASSES.items()}
+        # (no size asserts: Dynamo's guards already check every input's size and stride; ~3 % of a batch-32 update)
+        options = {"size_asserts": False}
+        self._passes = {
+            name: th.compile(fn, dynamic=False, options=options) if compile else fn for name, fn in _EAGER_PASSES.items()
+        }
+
+    def weights(self) -> Weights:
+        """The (weight, bias) of every layer, detached: the passes update them in place where they update them."""
+        return [(layer.weight.detach(), layer.bias.detach()) for layer in self.layers]
 
     def _run(self, name: str, *args: Any) -> Any:
         """A pass, compiled if asked; a pass that fails to compile warns and runs eagerly from then on."""
-        weights = [(layer.weight.detach(), layer.bias.detach()) for layer in self.layers]
+        weights = self.weights()
         cos_frequencies = self.net.cos_frequencies
         function = self._passes[name]
         try:
@@ -287,7 +424,7 @@ class ExplicitBackward:
                 raise
             warnings.warn(f"torch.compile of the IQN update failed, running it eagerly: {error}", stacklevel=3)
             self._passes[name] = eager
-            return eager(self.shape, weights, *args, cos_frequencies)
+            return eager(self.shape, weights, *args, cos_frequencies)  # (nothing was updated: compiling comes first)
 
     def _features(self, obs: PyTorchObs) -> th.Tensor:
         net = self.net
@@ -333,3 +470,45 @@ class ExplicitBackward:
                 else:  # in place: the learner process's flat parameters keep their gradients as views of one tensor
                     parameter.grad.copy_(grad)
         return loss
+
+    @th.no_grad()
+    def update(
+        self,
+        obs: PyTorchObs,
+        actions: th.Tensor,
+        taus: th.Tensor,
+        target: ExplicitBackward,
+        next_obs: PyTorchObs,
+        target_taus: th.Tensor,
+        rewards: th.Tensor,
+        dones: th.Tensor,
+        discounts: th.Tensor | float,
+        settings: UpdateSettings,
+        adam: AdamState,
+    ) -> th.Tensor:
+        """
+        A whole gradient step in one pass: the TD targets from ``target``'s network
+        (:func:`~sb3_guider.iqn.utils.td_targets`), the loss and gradient of :meth:`loss_and_gradients`, gradient
+        norm clipping and Adam's step, updating the parameters and ``adam``'s tensors in place. Compiled
+        (``compile=True``), the elementwise work of all of it fuses into a few loops between the matrix products and
+        nothing runs in Python between them. The gradients are not written into ``.grad``.
+
+        :param obs: Observations, batch of ``batch_size``
+        :param actions: Actions taken, shape ``(batch_size, 1)``
+        :param taus: Fractions of the online network, shape ``(batch_size, n_tau)``
+        :param target: The target network's passes
+        :param next_obs: Next observations
+        :param target_taus: Fractions of the target network (see :func:`~sb3_guider.iqn.utils.td_targets`)
+        :param rewards: Rewards, shape ``(batch_size, 1)``
+        :param dones: Termination flags, shape ``(batch_size, 1)``
+        :param discounts: ``gamma``, or one discount per sample, shape ``(batch_size, 1)``
+        :param settings: The update's settings
+        :param adam: The optimizer's state, from :func:`adam_state_for`
+        :return: The loss (a scalar tensor)
+        """
+        target_weights = target.weights()
+        next_features = target._features(next_obs)
+        return self._run(
+            "update", self._features(obs), actions, taus, target_weights, next_features, target_taus, rewards, dones,
+            discounts, settings, adam, adam.step_scalars(),
+        )  # fmt: skip

@@ -27,7 +27,13 @@ from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_nam
 from sb3_guider.common.buffers import is_multi_robot_n_step, multi_robot_n_step_buffer
 from sb3_guider.common.learner_process import LearnerProcess
 from sb3_guider.common.risk import RiskAdapter
-from sb3_guider.iqn.explicit_backward import ExplicitBackward, explicit_backward_for
+from sb3_guider.iqn.explicit_backward import (
+    AdamState,
+    ExplicitBackward,
+    UpdateSettings,
+    adam_state_for,
+    explicit_backward_for,
+)
 from sb3_guider.iqn.policies import (
     CnnPolicy,
     ImplicitQuantileNetwork,
@@ -36,7 +42,7 @@ from sb3_guider.iqn.policies import (
     MultiInputPolicy,
     MultiRobotPolicy,
 )
-from sb3_guider.iqn.utils import quantile_huber_loss
+from sb3_guider.iqn.utils import quantile_huber_loss, td_targets
 
 SelfIQN = TypeVar("SelfIQN", bound="IQN")
 
@@ -343,28 +349,22 @@ class IQN(OffPolicyAlgorithm):
         :param discounts: ``gamma`` (or ``gamma ** n`` per sample for n-step returns, shape ``(batch_size, 1)``)
         :return: Targets, shape ``(batch_size, n_tau_target)``
         """
-        batch_size = rewards.shape[0]
         with th.no_grad():
-            target_taus = th.rand(batch_size, self.n_tau_target, device=self.device)  # (batch_size, n_tau_target)
-            if self.target_mode == "greedy":
-                # One pass for both: n_tau_target fractions for the values, n_tau_act for picking the action
-                greedy_taus = th.rand(batch_size, self.n_tau_act, device=self.device)
-                all_taus = th.cat([target_taus, greedy_taus], dim=1)
-            else:
-                all_taus = target_taus
+            all_taus = self._target_taus(rewards.shape[0])
             passes = self._explicit_passes()
             if passes is not None:
                 next_quantiles = passes[1].quantiles(next_observations, all_taus)  # (batch_size, n_all_tau, n_actions)
             else:
                 next_quantiles = self.quantile_net_target(next_observations, all_taus)
-            values = next_quantiles[:, : self.n_tau_target]  # (batch_size, n_tau_target, n_actions)
-            if self.target_mode == "greedy":
-                next_actions = next_quantiles[:, self.n_tau_target :].mean(dim=1).argmax(dim=1)  # (batch_size,)
-                index = next_actions.view(-1, 1, 1).expand(batch_size, self.n_tau_target, 1)
-                next_values = values.gather(dim=2, index=index).squeeze(dim=2)  # (batch_size, n_tau_target)
-            else:
-                next_values = values.max(dim=2).values  # (batch_size, n_tau_target)
-            return rewards + (1 - dones) * discounts * next_values
+            return td_targets(next_quantiles, rewards, dones, discounts, self.n_tau_target, self.target_mode)
+
+    def _target_taus(self, batch_size: int) -> th.Tensor:
+        """Fresh target fractions: ``n_tau_target`` for the values, then (``"greedy"``) ``n_tau_act`` that pick ``a*``."""
+        target_taus = th.rand(batch_size, self.n_tau_target, device=self.device)  # (batch_size, n_tau_target)
+        if self.target_mode == "greedy":  # one pass of the target network for both
+            greedy_taus = th.rand(batch_size, self.n_tau_act, device=self.device)  # (batch_size, n_tau_act)
+            return th.cat([target_taus, greedy_taus], dim=1)
+        return target_taus
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         if self._delegate_train(gradient_steps, batch_size):
@@ -375,6 +375,8 @@ class IQN(OffPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
 
         passes = self._explicit_passes(check_layers=True)
+        adam = self._compiled_update_state(passes)
+        settings = UpdateSettings(self.huber_kappa, self.n_tau_target, self.target_mode, self.max_grad_norm)
         losses = []
         for _ in range(gradient_steps):
             # Sample replay buffer
@@ -382,6 +384,15 @@ class IQN(OffPolicyAlgorithm):
             # For n-step replay, discount factor is gamma**n_steps (when no early termination)
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
             n_samples = replay_data.rewards.shape[0]
+            if passes is not None and adam is not None:  # the whole step in one compiled pass
+                target_taus = self._target_taus(n_samples)  # (drawn in the same order as below)
+                taus = th.rand(n_samples, self.n_tau_train, device=self.device)  # (batch_size, n_tau_train)
+                loss = passes[0].update(
+                    replay_data.observations, replay_data.actions, taus, passes[1], replay_data.next_observations,
+                    target_taus, replay_data.rewards, replay_data.dones, discounts, settings, adam,
+                )  # fmt: skip
+                losses.append(loss.item())
+                continue
 
             target_quantiles = self.target_quantiles(
                 replay_data.next_observations, replay_data.rewards, replay_data.dones, discounts
@@ -573,6 +584,17 @@ class IQN(OffPolicyAlgorithm):
         passes = (online, target) if isinstance(online, ExplicitBackward) and isinstance(target, ExplicitBackward) else None
         self._explicit_cache = (key, _parameter_ids(networks), passes)
         return passes
+
+    def _compiled_update_state(self, passes: tuple[ExplicitBackward, ExplicitBackward] | None) -> AdamState | None:
+        """
+        With ``compile_update``, the optimizer's state for :meth:`ExplicitBackward.update` (the whole step compiled),
+        or None where the step runs in parts (no explicit passes, an optimizer other than plain Adam over the online
+        network: :func:`adam_state_for` says why).
+        """
+        if not self.compile_update or passes is None:
+            return None
+        adam = adam_state_for(self.policy.optimizer, passes[0].layers)
+        return adam if isinstance(adam, AdamState) else None
 
     def _optimized_parameters(self) -> list[th.nn.Parameter]:
         """The optimizer's parameters: the online network only (the target's have no gradient to clip), cached."""

@@ -55,3 +55,35 @@ def quantile_huber_loss(
     if reduction == "none":
         return per_sample
     return per_sample.mean()
+
+
+def td_targets(
+    next_quantiles: th.Tensor,
+    rewards: th.Tensor,
+    dones: th.Tensor,
+    discounts: th.Tensor | float,
+    n_tau_target: int,
+    target_mode: str,
+) -> th.Tensor:
+    """
+    TD targets ``y_j = r + (1 − done) γ Z'(s', τ'_j)[a']`` from the target network's quantiles of the next states.
+
+    :param next_quantiles: ``Z'(s', ·)`` at the ``n_tau_target`` target fractions, followed (``target_mode="greedy"``)
+        by the fractions that pick the greedy action, shape ``(batch_size, n_tau, n_actions)``
+    :param rewards: Rewards, shape ``(batch_size, 1)``
+    :param dones: Termination flags, shape ``(batch_size, 1)``
+    :param discounts: ``gamma``, or one discount per sample, shape ``(batch_size, 1)``
+    :param n_tau_target: Number of target fractions ``N'``
+    :param target_mode: ``"per_tau_max"`` (``a'`` maximizes each target fraction separately) or ``"greedy"``
+        (``a' = argmax_b`` of the mean over the remaining fractions)
+    :return: Targets, shape ``(batch_size, n_tau_target)``
+    """
+    values = next_quantiles[:, :n_tau_target]  # (batch_size, n_tau_target, n_actions)
+    if target_mode == "greedy":
+        batch_size = next_quantiles.shape[0]
+        next_actions = next_quantiles[:, n_tau_target:].mean(dim=1).argmax(dim=1)  # (batch_size,)
+        index = next_actions.view(-1, 1, 1).expand(batch_size, n_tau_target, 1)
+        next_values = values.gather(dim=2, index=index).squeeze(dim=2)  # (batch_size, n_tau_target)
+    else:
+        next_values = values.max(dim=2).values  # (batch_size, n_tau_target)
+    return rewards + (1 - dones) * discounts * next_values
