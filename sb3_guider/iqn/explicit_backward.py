@@ -402,7 +402,7 @@ class ExplicitBackward:
         self.shape = _Shape(encoder_sizes, len(torso), len(head))
         self.layers = [*encoders, *torso, tau_embedding, *head]
         # (no size asserts: Dynamo's guards already check every input's size and stride; ~3 % of a batch-32 update)
-        options = {"size_asserts": False}
+        options: dict[str, Any] = {"size_asserts": False}
         self._passes = {
             name: th.compile(fn, dynamic=False, options=options) if compile else fn for name, fn in _EAGER_PASSES.items()
         }
