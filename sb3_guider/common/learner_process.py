@@ -329,6 +329,7 @@ def _learner_main(
         n_parameters = sum(p.numel() for p in parameters)
         slots = th.frombuffer(shared.buf, dtype=th.float32, count=2 * n_parameters).view(2, n_parameters)
         flat = _FlatParameters(model) if _FlatParameters.applies(model) else None
+        on_cpu = all(p.device.type == "cpu" for p in parameters)
         connection.send(("ready",))
         while True:
             kind, request = connection.recv()
@@ -350,7 +351,9 @@ def _learner_main(
             with th.no_grad():
                 if flat:
                     slots[request["slot"]].copy_(flat.flat)
-                else:  # (a copy, not cat(out=...): the parameters may live on another device)
+                elif on_cpu:
+                    th.cat([p.detach().reshape(-1) for p in parameters], out=slots[request["slot"]])
+                else:  # (a copy, not cat(out=...): the slots are in host memory)
                     slots[request["slot"]].copy_(th.cat([p.detach().reshape(-1) for p in parameters]))
             logger = model.logger
             values, excluded = dict(logger.name_to_value), dict(logger.name_to_excluded)

@@ -271,6 +271,10 @@ class AdamState(NamedTuple):
         beta1, beta2 = self.betas
         return th.tensor([self.lr / (1 - beta1**step), (1 - beta2**step) ** 0.5], dtype=th.float32)
 
+    def count_step(self) -> None:
+        """Add the step just taken to every parameter's count (outside the compiled update: 14 fewer inputs)."""
+        th._foreach_add_(self.steps, 1)
+
 
 def adam_state_for(optimizer: th.optim.Optimizer, layers: list[nn.Linear]) -> AdamState | str:
     """
@@ -318,7 +322,8 @@ def _clip_and_adam(
 ) -> None:
     """
     ``clip_grad_norm_(max_grad_norm)`` then ``th.optim.Adam.step()`` (no weight decay, no AMSGrad), in place on the
-    weights and ``adam``'s tensors: the formulas of ``th.optim.Adam``'s single-tensor loop.
+    weights and ``adam``'s moments: the formulas of ``th.optim.Adam``'s single-tensor loop. The caller counts the
+    step (:meth:`AdamState.count_step`).
 
     :param step_scalars: :meth:`AdamState.step_scalars`
     """
@@ -328,8 +333,6 @@ def _clip_and_adam(
         total_norm = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(grad) for grad in grads]))
         coefficient = th.clamp(max_grad_norm / (total_norm + 1e-6), max=1.0)
         grads = [grad * coefficient for grad in grads]
-    for step in adam.steps:
-        step.add_(1)
     beta1, beta2 = adam.betas
     step_size, bias_correction2_sqrt = step_scalars[0], step_scalars[1]
     exp_avgs = [tensor for pair in adam.exp_avgs for tensor in pair]
@@ -374,10 +377,10 @@ class ExplicitBackward:
     Forward pass (no autograd) and hand-written backward pass of one :class:`ImplicitQuantileNetwork` of ReLU layers.
     Build it with :func:`explicit_backward_for`, which checks the network's structure.
 
-    Both passes are pure functions of the layers' tensors, so ``compile=True`` can hand them to ``torch.compile``
-    (Inductor fuses the elementwise work between the matrix products into a few loops); that needs a C++ compiler and
-    a few seconds at the first update (7.9 s on the development machine). If compiling fails, a warning says why and
-    the passes run eagerly.
+    The passes (:meth:`quantiles`, :meth:`loss_and_gradients` and the whole gradient step :meth:`update`) are
+    functions of the layers' tensors, so ``compile=True`` can hand them to ``torch.compile`` (Inductor fuses the
+    elementwise work between the matrix products into a few loops); that needs a C++ compiler and a few seconds at the
+    first update. If compiling fails, a warning says why and the passes run eagerly.
 
     :param net: The network
     :param encoders: ``MultiRobotExtractor``'s entity encoders (empty for ``FlattenExtractor``)
@@ -401,6 +404,7 @@ class ExplicitBackward:
         encoder_sizes = tuple(extractor.sizes) if isinstance(extractor, MultiRobotExtractor) else ()
         self.shape = _Shape(encoder_sizes, len(torso), len(head))
         self.layers = [*encoders, *torso, tau_embedding, *head]
+        self._weights: Weights = [(layer.weight, layer.bias) for layer in self.layers]
         # (no size asserts: Dynamo's guards already check every input's size and stride; ~3 % of a batch-32 update)
         options: dict[str, Any] = {"size_asserts": False}
         self._passes = {
@@ -408,8 +412,12 @@ class ExplicitBackward:
         }
 
     def weights(self) -> Weights:
-        """The (weight, bias) of every layer, detached: the passes update them in place where they update them."""
-        return [(layer.weight.detach(), layer.bias.detach()) for layer in self.layers]
+        """
+        The (weight, bias) of every layer: the parameters themselves (the passes run without autograd, and
+        :meth:`update` steps them in place). Listed once: a layer or parameter replaced later makes a new
+        :class:`ExplicitBackward` (``IQN._explicit_passes``), and ``.data`` replaced in place keeps the objects.
+        """
+        return self._weights
 
     def _run(self, name: str, *args: Any) -> Any:
         """A pass, compiled if asked; a pass that fails to compile warns and runs eagerly from then on."""
@@ -508,7 +516,9 @@ class ExplicitBackward:
         """
         target_weights = target.weights()
         next_features = target._features(next_obs)
-        return self._run(
+        loss = self._run(
             "update", self._features(obs), actions, taus, target_weights, next_features, target_taus, rewards, dones,
             discounts, settings, adam, adam.step_scalars(),
         )  # fmt: skip
+        adam.count_step()
+        return loss

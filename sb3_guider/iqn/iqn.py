@@ -110,9 +110,12 @@ class IQN(OffPolicyAlgorithm):
         :mod:`sb3_guider.iqn.explicit_backward` (the same gradients as autograd, in less time: README, Performance)
         where the network is one it covers (the default networks of ``MlpPolicy`` and ``MultiRobotPolicy``);
         other networks, and ``False``, train through autograd.
-    :param compile_update: With ``explicit_backward``, run its passes through ``torch.compile`` (needs a C++ compiler;
-        ~10 s of compiling at the first update of each process, then a faster update; falls back to eager with a
-        warning if compiling fails)
+    :param compile_update: With ``explicit_backward``, compile the whole gradient step with ``torch.compile``: TD
+        targets, loss and gradient, gradient clipping and the Adam step in one pass, on the optimizer's own state
+        (with an optimizer other than plain ``th.optim.Adam`` over the online network, the forward and backward
+        passes only, then ``optimizer.step()``). Needs a C++ compiler; a few seconds of compiling at the first update
+        of each process, then a faster update, equal to the eager one up to float rounding; falls back to eager with
+        a warning if compiling fails. The compiled step does not write the gradients into ``.grad``.
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
@@ -621,7 +624,15 @@ class IQN(OffPolicyAlgorithm):
 
 
 def _parameter_ids(networks: Iterable[th.nn.Module]) -> tuple[int, ...]:
-    return tuple(id(parameter) for network in networks for parameter in network.parameters())
+    """The ids of every module's parameters (a walk of the modules' dicts: 25 us for IQN's two networks here, 40 us
+    through ``parameters()``; ``train()`` pays it at every round)."""
+    ids: list[int] = []
+    modules = list(networks)
+    while modules:
+        module = modules.pop()
+        ids.extend(map(id, module._parameters.values()))
+        modules.extend(child for child in module._modules.values() if child is not None)
+    return tuple(ids)
 
 
 def _transitions_of(train_freq: int | tuple[int, str] | TrainFreq) -> int | None:

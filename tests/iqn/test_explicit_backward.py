@@ -9,12 +9,17 @@ from stable_baselines3.common.logger import Logger
 from torch import nn
 
 from sb3_guider import MultiRobotReplayBuffer
+from sb3_guider.common.learner_process import _FlatParameters
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
 from sb3_guider.iqn.explicit_backward import (
+    AdamState,
     ExplicitBackward,
+    _clip_and_adam,
     _loss_and_gradients,
     _quantiles,
+    _update,
+    adam_state_for,
     explicit_backward_for,
 )
 from sb3_guider.iqn.utils import quantile_huber_loss
@@ -217,3 +222,105 @@ def test_a_pass_that_fails_to_compile_warns_and_runs_eagerly(monkeypatch):
     with pytest.warns(UserWarning, match="torch.compile of the IQN update failed.*no C.. compiler found"):
         model.train(gradient_steps=2, batch_size=8)
     assert all(not th.equal(a, b) for a, b in zip(before, model.quantile_net.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("max_grad_norm", [None, 0.05])  # 0.05: the random gradients below are clipped
+def test_clip_and_adam_equals_clip_grad_norm_and_adam(max_grad_norm):
+    reference = _multi_robot_model(learning_rate=1e-2)
+    model = copy.deepcopy(reference)
+    passes = explicit_backward_for(model.quantile_net)
+    assert isinstance(passes, ExplicitBackward)
+    gen = th.Generator().manual_seed(0)
+    for _ in range(3):
+        gradients = [th.randn(p.shape, generator=gen) for p in reference.quantile_net.parameters()]
+        for parameter, grad in zip(reference.quantile_net.parameters(), gradients, strict=True):
+            parameter.grad = grad.clone()
+        if max_grad_norm is not None:
+            th.nn.utils.clip_grad_norm_(list(reference.quantile_net.parameters()), max_grad_norm)
+        reference.policy.optimizer.step()
+
+        adam = adam_state_for(model.policy.optimizer, passes.layers)
+        assert isinstance(adam, AdamState)
+        grads = dict(zip([id(p) for p in model.quantile_net.parameters()], gradients, strict=True))
+        layer_grads = [(grads[id(layer.weight)], grads[id(layer.bias)]) for layer in passes.layers]
+        with th.no_grad():
+            _clip_and_adam(passes.weights(), layer_grads, adam, adam.step_scalars(), max_grad_norm)
+        adam.count_step()
+
+    for (name, expected), parameter in zip(
+        reference.quantile_net.named_parameters(), model.quantile_net.parameters(), strict=True
+    ):
+        th.testing.assert_close(parameter, expected, rtol=1e-6, atol=1e-7, msg=name)
+        expected_state = reference.policy.optimizer.state[expected]
+        state = model.policy.optimizer.state[parameter]
+        assert state["step"] == expected_state["step"] == 3
+        assert state["step"].dtype == expected_state["step"].dtype and state["step"].device == expected_state["step"].device
+        for key in ("exp_avg", "exp_avg_sq"):
+            th.testing.assert_close(state[key], expected_state[key], rtol=1e-6, atol=1e-9, msg=f"{name} {key}")
+
+
+@pytest.mark.parametrize(
+    ("optimizer_class", "optimizer_kwargs", "reason"),
+    [
+        (th.optim.SGD, {}, "the optimizer is SGD, not Adam"),
+        (th.optim.Adam, {"weight_decay": 1e-4}, "sets weight_decay"),
+        (th.optim.Adam, {"amsgrad": True}, "sets amsgrad"),
+    ],
+)
+def test_the_whole_update_compiles_only_for_plain_adam(optimizer_class, optimizer_kwargs, reason):
+    policy_kwargs = dict(optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs)
+    model = _multi_robot_model(compile_update=True, policy_kwargs=policy_kwargs)
+    passes = model._explicit_passes()
+    assert passes is not None
+    assert reason in adam_state_for(model.policy.optimizer, passes[0].layers)
+    assert model._compiled_update_state(passes) is None  # the compiled passes, then optimizer.step()
+    assert _FlatParameters.applies(model) == (optimizer_class is th.optim.Adam)
+
+
+def test_a_learner_process_keeps_the_per_parameter_layout_for_the_compiled_update():
+    assert not _FlatParameters.applies(_multi_robot_model(compile_update=True))  # it clips and steps Adam itself
+    assert _FlatParameters.applies(_multi_robot_model(compile_update=False))
+
+
+def test_adam_state_for_refuses_what_adam_would_not_do_alike():
+    model = _multi_robot_model()
+    layers = explicit_backward_for(model.quantile_net).layers
+    optimizer = model.policy.optimizer
+    adam = adam_state_for(optimizer, layers)
+    assert isinstance(adam, AdamState)  # a fresh optimizer: the state Adam's first step creates
+    assert all(float(step) == 0 for step in adam.steps)
+    assert all(not exp_avg.any() for pair in adam.exp_avgs for exp_avg in pair)
+    optimizer.state[layers[0].weight]["step"] += 1
+    assert adam_state_for(optimizer, layers) == "the optimizer's parameters have taken different numbers of steps"
+    optimizer.add_param_group({"params": [th.nn.Parameter(th.zeros(2))]})
+    assert adam_state_for(optimizer, layers) == "the optimizer has more than one parameter group"
+    assert adam_state_for(th.optim.Adam(layers[0].parameters()), layers) == (
+        "the optimizer's parameters are not the online network's"
+    )
+
+
+@pytest.mark.skipif(not _has_c_compiler(), reason="torch.compile needs a C++ compiler")
+@pytest.mark.parametrize(("target_mode", "n_steps"), [("per_tau_max", 1), ("greedy", 3)])
+def test_the_compiled_update_trains_like_the_eager_one(target_mode, n_steps):
+    """The same seed, the same parameters and optimizer state, the whole step compiled or not."""
+    models = []
+    for compile_update in (True, False):
+        model = _fill(
+            _multi_robot_model(compile_update=compile_update, target_mode=target_mode, n_steps=n_steps, learning_rate=1e-3)
+        )
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        th.manual_seed(3)
+        model.train(gradient_steps=15, batch_size=16)
+        models.append(model)
+    compiled, eager = models
+    passes = compiled._explicit_passes()
+    assert compiled._compiled_update_state(passes) is not None
+    assert passes[0]._passes["update"] is not _update  # compiled, no fallback to eager
+    th.testing.assert_close(
+        compiled.logger.name_to_value["train/loss"], eager.logger.name_to_value["train/loss"], rtol=1e-5, atol=0
+    )
+    for (name, a), b in zip(compiled.quantile_net.named_parameters(), eager.quantile_net.parameters(), strict=True):
+        th.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+        state, expected_state = compiled.policy.optimizer.state[a], eager.policy.optimizer.state[b]
+        assert state["step"] == expected_state["step"] == 15
+        th.testing.assert_close(state["exp_avg"], expected_state["exp_avg"], rtol=1e-4, atol=1e-7, msg=name)
