@@ -41,6 +41,7 @@ from sb3_guider.iqn.policies import (
     MlpPolicy,
     MultiInputPolicy,
     MultiRobotPolicy,
+    parameter_ids,
 )
 from sb3_guider.iqn.utils import quantile_huber_loss, td_targets
 
@@ -580,12 +581,12 @@ class IQN(OffPolicyAlgorithm):
         networks = (self.quantile_net, self.quantile_net_target)
         key = (*networks, self.compile_update)
         cached = getattr(self, "_explicit_cache", None)
-        if cached is not None and cached[0] == key and not (check_layers and cached[1] != _parameter_ids(networks)):
+        if cached is not None and cached[0] == key and not (check_layers and cached[1] != parameter_ids(networks)):
             return cached[2]
         online = explicit_backward_for(networks[0], compile=self.compile_update)
         target = explicit_backward_for(networks[1], compile=self.compile_update)
         passes = (online, target) if isinstance(online, ExplicitBackward) and isinstance(target, ExplicitBackward) else None
-        self._explicit_cache = (key, _parameter_ids(networks), passes)
+        self._explicit_cache = (key, parameter_ids(networks), passes)
         return passes
 
     def _compiled_update_state(self, passes: tuple[ExplicitBackward, ExplicitBackward] | None) -> AdamState | None:
@@ -621,18 +622,6 @@ class IQN(OffPolicyAlgorithm):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]
         return state_dicts, []
-
-
-def _parameter_ids(networks: Iterable[th.nn.Module]) -> tuple[int, ...]:
-    """The ids of every module's parameters (a walk of the modules' dicts: 25 us for IQN's two networks here, 40 us
-    through ``parameters()``; ``train()`` pays it at every round)."""
-    ids: list[int] = []
-    modules = list(networks)
-    while modules:
-        module = modules.pop()
-        ids.extend(map(id, module._parameters.values()))
-        modules.extend(child for child in module._modules.values() if child is not None)
-    return tuple(ids)
 
 
 def _transitions_of(train_freq: int | tuple[int, str] | TrainFreq) -> int | None:

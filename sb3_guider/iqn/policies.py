@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict
 from typing import Any
 
@@ -233,6 +233,18 @@ class ImplicitQuantileNetwork(BasePolicy):
         return data
 
 
+def parameter_ids(networks: Iterable[nn.Module]) -> tuple[int, ...]:
+    """The ids of every module's parameters (a walk of the modules' dicts: 25 us for IQN's two networks here, 40 us
+    through ``parameters()``), to notice a layer or parameter replaced inside a network."""
+    ids: list[int] = []
+    modules = list(networks)
+    while modules:
+        module = modules.pop()
+        ids.extend(map(id, module._parameters.values()))
+        modules.extend(child for child in module._modules.values() if child is not None)
+    return tuple(ids)
+
+
 def _default_arch(features_extractor_class: type[BaseFeaturesExtractor]) -> tuple[list[int], list[int]]:
     """Default ``(torso_arch, net_arch)`` for a features extractor."""
     if issubclass(features_extractor_class, MultiRobotExtractor):
@@ -458,7 +470,33 @@ class IQNPolicy(BasePolicy):
         :return: Values, shape ``(batch_size, n_actions)``
         """
         taus = self.acting_taus(_batch_size(obs), deterministic, alpha)
-        return self.quantile_net(obs, taus).mean(dim=1)
+        return self._acting_quantiles(obs, taus).mean(dim=1)
+
+    def _acting_quantiles(self, obs: PyTorchObs, taus: th.Tensor) -> th.Tensor:
+        """
+        ``quantile_net(obs, taus)``. Without autograd and with fractions per sample, through the forward pass of
+        :mod:`~sb3_guider.iqn.explicit_backward` where it covers the network: the same values, less dispatch (1.42-1.45
+        vs 1.52-1.69 ms for the K = 32 fractions of 21 robots here). One row of fractions for all samples stays with
+        the module, which then embeds the fractions once.
+        """
+        if th.is_grad_enabled() or taus.shape[0] == 1:
+            return self.quantile_net(obs, taus)
+        passes = self._explicit_forward()
+        return self.quantile_net(obs, taus) if passes is None else passes.quantiles(obs, taus)
+
+    def _explicit_forward(self) -> Any:
+        """The :class:`~sb3_guider.iqn.explicit_backward.ExplicitBackward` of ``quantile_net`` or None, cached while
+        the network and its parameters stay the same objects (checked at every call: ~12 us)."""
+        from sb3_guider.iqn.explicit_backward import ExplicitBackward, explicit_backward_for  # (imports this module)
+
+        net = self.quantile_net
+        ids = parameter_ids((net,))
+        cached = getattr(self, "_explicit_forward_cache", None)
+        if cached is None or cached[0] is not net or cached[1] != ids:
+            passes = explicit_backward_for(net)
+            cached = (net, ids, passes if isinstance(passes, ExplicitBackward) else None)
+            self._explicit_forward_cache = cached
+        return cached[2]
 
     def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)

@@ -324,3 +324,24 @@ def test_the_compiled_update_trains_like_the_eager_one(target_mode, n_steps):
         state, expected_state = compiled.policy.optimizer.state[a], eager.policy.optimizer.state[b]
         assert state["step"] == expected_state["step"] == 15
         th.testing.assert_close(state["exp_avg"], expected_state["exp_avg"], rtol=1e-4, atol=1e-7, msg=name)
+
+
+def test_acting_goes_through_the_explicit_forward_and_follows_a_replaced_layer():
+    model = _multi_robot_model()
+    policy = model.policy
+    obs, _ = policy.obs_to_tensor(model.get_env().reset())
+    taus = policy.acting_taus(obs.shape[0])  # (n_slots, n_tau_act): one row per sample
+    with th.no_grad():
+        th.testing.assert_close(policy._acting_quantiles(obs, taus), policy.quantile_net(obs, taus))
+    first = policy._explicit_forward()
+    assert isinstance(first, ExplicitBackward)
+    assert policy._explicit_forward() is first  # cached
+    policy.quantile_net.head[2] = nn.Linear(156, 156)  # a new layer: new passes that read it
+    second = policy._explicit_forward()
+    assert second is not first and policy.quantile_net.head[2] in second.layers
+    with th.no_grad():
+        th.testing.assert_close(policy._acting_quantiles(obs, taus), policy.quantile_net(obs, taus))
+    policy.quantile_net.head[2] = nn.Tanh()  # a network it does not cover: the module acts
+    assert policy._explicit_forward() is None
+    with th.no_grad():
+        th.testing.assert_close(policy._acting_quantiles(obs, taus), policy.quantile_net(obs, taus), rtol=0, atol=0)
