@@ -362,6 +362,7 @@ def _update(
     cos_frequencies: th.Tensor,
 ) -> th.Tensor:
     """One whole gradient step of :meth:`ExplicitBackward.update`; returns the loss."""
+    # (both networks read the online network's cos_frequencies: a fixed buffer, π·i, equal in the two)
     next_quantiles = _quantiles(shape, target_weights, next_features, target_taus, cos_frequencies)
     targets = td_targets(next_quantiles, rewards, dones, discounts, settings.n_tau_target, settings.target_mode)
     loss, gradients = _loss_and_gradients(shape, weights, features, actions, taus, targets, settings.kappa, cos_frequencies)
