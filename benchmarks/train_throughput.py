@@ -9,9 +9,9 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
   each product timed here on random tensors of its shape: no implementation of this network on this CPU in float32
   can do a step faster. ``IQN_autograd`` is the same IQN with ``explicit_backward=False`` (the update through
   autograd instead of :mod:`sb3_guider.iqn.explicit_backward`), ``IQN_compiled`` with ``compile_update=True``
-  (its passes through ``torch.compile``; compiled before the timing). The reference (Lin et al.'s ``Agent.train()``) is
-  *documented*: 4.40 ms at batch 32 on one thread of this machine (``shared/docs/reference_lin_stack.md`` §8c), not
-  measured by this script.
+  (the whole gradient step through ``torch.compile``; compiled before the timing). The reference (Lin et al.'s
+  ``Agent.train()``) is *documented*: 4.40 ms at batch 32 on one thread of this machine
+  (``shared/docs/reference_lin_stack.md`` §8c), not measured by this script.
 - ``decision_ms``: one deterministic ``predict`` (K = 32 fractions) for a batch of 1 and of 12 robots; the
   reference's documented 0.31 ms (1 robot) and 0.84 ms (12 robots in one forward).
 - ``maritime_learn``: transitions (slot steps) per second of ``learn()`` on the Maritime curriculum's first stage

@@ -106,8 +106,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument(
         "--compile-update",
         action="store_true",
-        help="IQN: run the update's explicit forward and backward passes through torch.compile (needs a C++ compiler; "
-        "~10 s of compiling per process, then faster updates; the same results up to float rounding)",
+        help="IQN: compile the whole gradient step (targets, loss and gradient, clipping, Adam) with torch.compile "
+        "(needs a C++ compiler; ~4 s of compiling per process, 23 s with an empty compile cache, then faster updates; the "
+        "same results up to float rounding)",
     )
     parser.add_argument("--verbose", type=int, default=0)
     parser.set_defaults(func=train_main)

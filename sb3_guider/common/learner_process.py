@@ -351,10 +351,12 @@ def _learner_main(
             with th.no_grad():
                 if flat:
                     slots[request["slot"]].copy_(flat.flat)
-                elif on_cpu:
-                    th.cat([p.detach().reshape(-1) for p in parameters], out=slots[request["slot"]])
-                else:  # (a copy, not cat(out=...): the slots are in host memory)
-                    slots[request["slot"]].copy_(th.cat([p.detach().reshape(-1) for p in parameters]))
+                else:
+                    parts = [p.detach().reshape(-1) for p in parameters]
+                    if on_cpu:
+                        th.cat(parts, out=slots[request["slot"]])
+                    else:  # (a copy, not cat(out=...): the slots are in host memory)
+                        slots[request["slot"]].copy_(th.cat(parts))
             logger = model.logger
             values, excluded = dict(logger.name_to_value), dict(logger.name_to_excluded)
             connection.send(("trained", values, excluded, model._n_updates, request["slot"]))

@@ -16,6 +16,10 @@ whose features extractor is :class:`~sb3_guider.iqn.policies.MultiRobotExtractor
 ``FlattenExtractor``, whose torso and head are ``create_mlp`` stacks of biased ``Linear`` layers with ReLU, on float32
 parameters that all require gradients. :func:`explicit_backward_for` says why another network is not covered, and
 IQN then trains it through autograd as before.
+
+With ``IQN(compile_update=True)``, :meth:`ExplicitBackward.update` runs the whole gradient step (TD targets, loss and
+gradient, clipping, Adam on the optimizer's own state) as one ``torch.compile``d function. Acting with fractions per
+sample uses the eager forward pass (``IQNPolicy._acting_quantiles``).
 """
 
 from __future__ import annotations

@@ -574,7 +574,7 @@ class IQN(OffPolicyAlgorithm):
         network object.
 
         :param check_layers: Also rebuild them if a layer inside a network was replaced (listing the parameters costs
-            ~20 us, so ``train()`` checks once per round, not at every step)
+            ~25 us, so ``train()`` checks once per round, not at every step)
         """
         if not self.explicit_backward:
             return None
