@@ -259,7 +259,7 @@ class AdamState(NamedTuple):
 
     exp_avgs: Weights
     exp_avg_sqs: Weights
-    steps: list[th.Tensor]  # one 0-d step count per parameter, all equal
+    steps: th.Tensor  # (n_parameters,): every parameter's step count, all equal; each state["step"] is a view of it
     lr: float
     betas: tuple[float, float]
     eps: float
@@ -276,8 +276,29 @@ class AdamState(NamedTuple):
         return th.tensor([self.lr / (1 - beta1**step), (1 - beta2**step) ** 0.5], dtype=th.float32)
 
     def count_step(self) -> None:
-        """Add the step just taken to every parameter's count (outside the compiled update: 14 fewer inputs)."""
-        th._foreach_add_(self.steps, 1)
+        """Add the step just taken to every parameter's count (one in-place add on the tensor they view)."""
+        self.steps.add_(1)
+
+
+def _step_counts(states: list[dict[str, Any]]) -> th.Tensor:
+    """
+    One tensor of the step counts in ``states`` (in their order), ``state["step"]`` becoming views of it, so that
+    counting a step is one add instead of one per parameter (18 us per update for 14 parameters). ``th.optim.Adam``
+    reads and adds to the views in place as to its own 0-d tensors; a loaded state dict brings separate tensors,
+    which are gathered again here.
+    """
+    steps = [state["step"] for state in states]
+    base = steps[0]._base
+    if (
+        base is not None
+        and base.shape == (len(steps),)
+        and all(step._base is base and step.storage_offset() - base.storage_offset() == k for k, step in enumerate(steps))
+    ):
+        return base
+    base = th.stack([step.detach() for step in steps])  # (n_parameters,)
+    for k, state in enumerate(states):
+        state["step"] = base[k]
+    return base
 
 
 def adam_state_for(optimizer: th.optim.Optimizer, layers: list[nn.Linear]) -> AdamState | str:
@@ -308,13 +329,14 @@ def adam_state_for(optimizer: th.optim.Optimizer, layers: list[nn.Linear]) -> Ad
             state["exp_avg_sq"] = th.zeros_like(parameter, memory_format=th.preserve_format)
     if not all(state.keys() == {"step", "exp_avg", "exp_avg_sq"} for state in states):
         return "the optimizer's state is not Adam's for every parameter"
-    if len({float(state["step"]) for state in states}) != 1:
+    steps = _step_counts(states)
+    if not bool((steps == steps[0]).all()):
         return "the optimizer's parameters have taken different numbers of steps"
     moments = [[state[key] for state in states] for key in ("exp_avg", "exp_avg_sq")]
     return AdamState(
         exp_avgs=list(zip(moments[0][::2], moments[0][1::2], strict=True)),
         exp_avg_sqs=list(zip(moments[1][::2], moments[1][1::2], strict=True)),
-        steps=[state["step"] for state in states],
+        steps=steps,
         lr=float(group["lr"]),
         betas=(float(group["betas"][0]), float(group["betas"][1])),
         eps=float(group["eps"]),
@@ -410,8 +432,10 @@ class ExplicitBackward:
         self.shape = _Shape(encoder_sizes, len(torso), len(head))
         self.layers = [*encoders, *torso, tau_embedding, *head]
         self._weights: Weights = [(layer.weight, layer.bias) for layer in self.layers]
-        # (no size asserts: Dynamo's guards already check every input's size and stride; ~3 % of a batch-32 update)
-        options: dict[str, Any] = {"size_asserts": False}
+        # No size asserts: Dynamo's guards already check every input's size and stride (~3 % of a batch-32 update).
+        # A C++ wrapper: the compiled code's ~60 kernel and product calls are made from C++, not Python (~5 % of a
+        # batch-32 update; the same compile time)
+        options: dict[str, Any] = {"size_asserts": False, "cpp_wrapper": True}
         self._passes = {
             name: th.compile(fn, dynamic=False, options=options) if compile else fn for name, fn in _EAGER_PASSES.items()
         }

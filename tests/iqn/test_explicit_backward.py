@@ -259,6 +259,30 @@ def test_clip_and_adam_equals_clip_grad_norm_and_adam(max_grad_norm):
             th.testing.assert_close(state[key], expected_state[key], rtol=1e-6, atol=1e-9, msg=f"{name} {key}")
 
 
+def test_the_step_counts_are_one_tensor_that_adam_and_a_loaded_state_keep_counting():
+    model = _multi_robot_model()
+    layers = explicit_backward_for(model.quantile_net).layers
+    optimizer = model.policy.optimizer
+    adam = adam_state_for(optimizer, layers)
+    assert isinstance(adam, AdamState)
+    parameters = [p for layer in layers for p in (layer.weight, layer.bias)]
+    assert all(optimizer.state[p]["step"]._base is adam.steps for p in parameters)
+    adam.count_step()
+    assert [float(optimizer.state[p]["step"]) for p in parameters] == [1.0] * len(parameters)
+    for parameter in parameters:  # th.optim.Adam's own step adds to the views
+        parameter.grad = th.ones_like(parameter)
+    optimizer.step()
+    assert adam.steps.tolist() == [2.0] * len(parameters)
+
+    restored = th.optim.Adam(model.quantile_net.parameters())
+    restored.load_state_dict(copy.deepcopy(optimizer.state_dict()))
+    again = adam_state_for(restored, layers)
+    assert isinstance(again, AdamState) and again.steps is not adam.steps
+    again.count_step()
+    assert [float(restored.state[p]["step"]) for p in parameters] == [3.0] * len(parameters)
+    assert adam.steps.tolist() == [2.0] * len(parameters)  # the first optimizer's counts are its own
+
+
 @pytest.mark.parametrize(
     ("optimizer_class", "optimizer_kwargs", "reason"),
     [
