@@ -22,6 +22,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, ReplayBufferSamples
@@ -64,7 +65,8 @@ class _MaskedAddMixin:
     ) -> None:
         if optimize_memory_usage:
             raise ValueError(f"{type(self).__name__} does not support optimize_memory_usage=True")
-        # Rows are stored in one column (n_envs=1), so SB3's sampling and _get_samples work unchanged. The slot
+        # Rows are stored in one column (n_envs=1), so SB3's sampling and _get_samples work unchanged (the 1-step
+        # Box buffer's _get_samples only skips SB3's column draw and a copy). The slot
         # count is read from each add() call, so a loaded buffer works with a VecEnv of any size.
         super().__init__(  # type: ignore[call-arg]
             buffer_size,
@@ -128,6 +130,20 @@ class MultiRobotReplayBuffer(_MaskedAddMixin, ReplayBuffer):
         self.observations[rows, 0] = obs[keep]
         self.next_observations[rows, 0] = next_obs[keep]
         self._add_common(rows, keep, action, reward, done, infos)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """
+        SB3's ``ReplayBuffer._get_samples`` for rows that all live in column 0: no column is drawn per sample (SB3's
+        ``randint(0, 1)`` draws nothing from the generator either, so a seed gives the same batches), and torch takes
+        over the freshly indexed arrays instead of copying them again (``th.tensor``): 13 instead of 33 us for a
+        batch of 32 here, once per gradient step.
+        """
+        observations = self._normalize_obs(self.observations[batch_inds, 0, :], env)
+        next_observations = self._normalize_obs(self.next_observations[batch_inds, 0, :], env)
+        dones = (self.dones[batch_inds, 0] * (1 - self.timeouts[batch_inds, 0])).reshape(-1, 1)
+        rewards = self._normalize_reward(self.rewards[batch_inds, 0].reshape(-1, 1), env)
+        data = (observations, self.actions[batch_inds, 0, :], next_observations, dones, rewards)
+        return ReplayBufferSamples(*(th.from_numpy(np.ascontiguousarray(array)).to(self.device) for array in data))
 
 
 class MultiRobotDictReplayBuffer(_MaskedAddMixin, DictReplayBuffer):

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_guider import MultiRobotDictReplayBuffer, MultiRobotReplayBuffer
 
@@ -42,6 +43,30 @@ def test_wraps_around_and_samples_only_stored_transitions():
     assert 3 not in slots  # the never-active slot is never sampled
     np.testing.assert_array_equal(batch.next_observations[:, 2].numpy(), np.ones(256))
     np.testing.assert_array_equal(batch.rewards[:, 0].numpy(), batch.observations[:, 0].numpy())
+
+
+def test_samples_equal_sb3s_and_draw_the_same_indices():
+    buffer = MultiRobotReplayBuffer(40, OBS, ACT, device="cpu", n_envs=4)
+    for step in range(6):
+        add_step(buffer, step, [True, True, step % 2 == 0, True], truncated=[step == 3, False, False, False])
+    buffer.dones[: buffer.pos, 0] = np.arange(buffer.pos) % 3 == 2  # every third row ends an episode
+    assert buffer.timeouts[11, 0] and buffer.dones[11, 0]  # (one of them by the time limit)
+    np.random.seed(1)  # noqa: NPY002  (SB3 buffers sample from the legacy global generator)
+    ours = buffer.sample(16)
+    after_ours = np.random.rand()  # noqa: NPY002
+    np.random.seed(1)  # noqa: NPY002
+    batch_inds = np.random.randint(0, buffer.pos, size=16)  # noqa: NPY002  (what ReplayBuffer.sample draws)
+    sb3 = ReplayBuffer._get_samples(buffer, batch_inds)
+    assert after_ours == np.random.rand()  # noqa: NPY002  (the same draws from the generator)
+    for name, tensor in ours._asdict().items():
+        expected = getattr(sb3, name)
+        if expected is None:
+            assert tensor is None, name
+            continue
+        assert tensor.dtype == expected.dtype and tensor.is_contiguous(), name
+        th.testing.assert_close(tensor, expected, rtol=0, atol=0, msg=name)
+    assert ours.dones.shape == (16, 1) and ours.dones.sum() > 0
+    assert 11 in batch_inds  # the time-limit ending is sampled, and not a termination in either
 
 
 def test_slot_count_comes_from_each_step():
