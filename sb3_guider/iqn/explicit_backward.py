@@ -19,7 +19,8 @@ IQN then trains it through autograd as before.
 
 With ``IQN(compile_update=True)``, :meth:`ExplicitBackward.update` runs the whole gradient step (TD targets, loss and
 gradient, clipping, Adam on the optimizer's own state) as one ``torch.compile``d function. Acting with fractions per
-sample uses the eager forward pass (``IQNPolicy._acting_quantiles``).
+sample uses the eager forward pass, averaged over the fractions before the output layer
+(``IQNPolicy._acting_values``).
 """
 
 from __future__ import annotations
@@ -148,11 +149,17 @@ def _forward(
     taus: th.Tensor,
     cos_frequencies: th.Tensor,
     keep_activations: bool = True,
+    mean_over_taus: bool = False,
 ) -> _ForwardPass:
     """
     The quantiles of ``features`` (the preprocessed, flattened observations) at ``taus`` ``(batch_size, n_tau)``, with
     every activation the backward pass needs (only the last of each part without ``keep_activations``: a forward
-    pass alone then frees each activation once the next layer has read it, as a module forward under no_grad does).
+    pass alone then frees each activation once the next layer has read it, as a module forward under no_grad does,
+    and multiplies ``ψ(s)`` into ``φ(τ)`` in place).
+
+    :param mean_over_taus: Return the mean of the quantiles over the fractions, ``(batch_size, n_actions)``, instead
+        (the output layer is affine, so it is applied once to the mean of its inputs: one product of ``batch_size``
+        rows instead of ``batch_size * n_tau`` and no mean over the outputs)
     """
     batch_size, n_tau = taus.shape
     n_encoders = len(shape.encoder_sizes)
@@ -167,16 +174,23 @@ def _forward(
         output = _linear_relu(layer, torso_activations[-1])
         torso_activations = [*torso_activations, output] if keep_activations else [output]
     state_embedding = torso_activations[-1]  # (batch_size, embedding_dim)
-    cos = th.cos(taus.unsqueeze(-1) * cos_frequencies).view(batch_size * n_tau, -1)  # (batch_size * n_tau, n_cos)
+    cos = (taus.unsqueeze(-1) * cos_frequencies).cos_().view(batch_size * n_tau, -1)  # (batch_size * n_tau, n_cos)
     tau_embedding = _linear_relu(weights[n_encoders + shape.n_torso], cos)  # (batch_size * n_tau, embedding_dim)
-    hidden = state_embedding.unsqueeze(1) * tau_embedding.view(batch_size, n_tau, -1)  # (batch_size, n_tau, dim)
+    tau_embeddings = tau_embedding.view(batch_size, n_tau, -1)  # (batch_size, n_tau, embedding_dim)
+    if keep_activations:  # (the backward pass reads φ(τ))
+        hidden = state_embedding.unsqueeze(1) * tau_embeddings
+    else:
+        hidden = tau_embeddings.mul_(state_embedding.unsqueeze(1))
     head_activations = [hidden.view(batch_size * n_tau, -1)]
     head = weights[len(weights) - shape.n_head :]
     for layer in head[:-1]:
         output = _linear_relu(layer, head_activations[-1])
         head_activations = [*head_activations, output] if keep_activations else [output]
     weight, bias = head[-1]
-    quantiles = th.addmm(bias, head_activations[-1], weight.t())  # (batch_size * n_tau, n_actions)
+    last = head_activations[-1]  # (batch_size * n_tau, width)
+    if mean_over_taus:
+        last = last.view(batch_size, n_tau, -1).mean(dim=1)  # (batch_size, width)
+    quantiles = th.addmm(bias, last, weight.t())  # (batch_size * n_tau, n_actions), or (batch_size, n_actions)
     return _ForwardPass(quantiles, inputs, encoded, torso_activations, cos, tau_embedding, head_activations)
 
 
@@ -184,6 +198,12 @@ def _quantiles(shape: _Shape, weights: Weights, features: th.Tensor, taus: th.Te
     batch_size, n_tau = taus.shape
     forward = _forward(shape, weights, features, taus, cos_frequencies, keep_activations=False)
     return forward.quantiles.view(batch_size, n_tau, -1)
+
+
+def _mean_quantiles(
+    shape: _Shape, weights: Weights, features: th.Tensor, taus: th.Tensor, cos_frequencies: th.Tensor
+) -> th.Tensor:
+    return _forward(shape, weights, features, taus, cos_frequencies, keep_activations=False, mean_over_taus=True).quantiles
 
 
 def _layer_gradients(output_grad: th.Tensor, layer_input: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -396,7 +416,12 @@ def _update(
     return loss
 
 
-_EAGER_PASSES: dict[str, Callable[..., Any]] = {"quantiles": _quantiles, "loss": _loss_and_gradients, "update": _update}
+_EAGER_PASSES: dict[str, Callable[..., Any]] = {
+    "quantiles": _quantiles,
+    "mean_quantiles": _mean_quantiles,
+    "loss": _loss_and_gradients,
+    "update": _update,
+}
 
 
 class ExplicitBackward:
@@ -482,6 +507,21 @@ class ExplicitBackward:
         if taus.ndim != 2 or taus.shape[0] not in (1, batch_size):
             raise ValueError(f"taus must have shape ({batch_size}, n_tau) or (1, n_tau), got {tuple(taus.shape)}")
         return self._run("quantiles", self._features(obs), taus.expand(batch_size, -1).contiguous())
+
+    @th.no_grad()
+    def mean_quantiles(self, obs: PyTorchObs, taus: th.Tensor) -> th.Tensor:
+        """
+        ``net(obs, taus).mean(dim=1)`` without autograd (the same value up to rounding: the output layer is applied
+        to the mean of its inputs over the fractions, see :func:`_forward`).
+
+        :param obs: Observations, batch of ``batch_size``
+        :param taus: Fractions, shape ``(batch_size, n_tau)``
+        :return: The mean over the fractions of every action's quantiles, shape ``(batch_size, n_actions)``
+        """
+        batch_size = _batch_size(obs)
+        if taus.ndim != 2 or taus.shape[0] != batch_size:
+            raise ValueError(f"taus must have shape ({batch_size}, n_tau), got {tuple(taus.shape)}")
+        return self._run("mean_quantiles", self._features(obs), taus)
 
     @th.no_grad()
     def loss_and_gradients(

@@ -470,19 +470,20 @@ class IQNPolicy(BasePolicy):
         :return: Values, shape ``(batch_size, n_actions)``
         """
         taus = self.acting_taus(_batch_size(obs), deterministic, alpha)
-        return self._acting_quantiles(obs, taus).mean(dim=1)
+        return self._acting_values(obs, taus)
 
-    def _acting_quantiles(self, obs: PyTorchObs, taus: th.Tensor) -> th.Tensor:
+    def _acting_values(self, obs: PyTorchObs, taus: th.Tensor) -> th.Tensor:
         """
-        ``quantile_net(obs, taus)``. Without autograd and with fractions per sample, through the forward pass of
-        :mod:`~sb3_guider.iqn.explicit_backward` where it covers the network: the same values, less dispatch (1.42-1.45
-        vs 1.52-1.69 ms for the K = 32 fractions of 21 robots here). One row of fractions for all samples stays with
-        the module, which then embeds the fractions once.
+        ``quantile_net(obs, taus).mean(dim=1)``. Without autograd and with fractions per sample, through
+        :meth:`~sb3_guider.iqn.explicit_backward.ExplicitBackward.mean_quantiles` where it covers the network: the
+        same values up to rounding, less dispatch and one product fewer (1.26-1.34 vs 1.41-1.53 ms for the K = 32
+        fractions of 21 robots here, interleaved). One row of fractions for all samples stays with the module, which
+        then embeds the fractions once.
         """
         if th.is_grad_enabled() or taus.shape[0] == 1:
-            return self.quantile_net(obs, taus)
+            return self.quantile_net(obs, taus).mean(dim=1)
         passes = self._explicit_forward()
-        return self.quantile_net(obs, taus) if passes is None else passes.quantiles(obs, taus)
+        return self.quantile_net(obs, taus).mean(dim=1) if passes is None else passes.mean_quantiles(obs, taus)
 
     def _explicit_forward(self) -> Any:
         """The :class:`~sb3_guider.iqn.explicit_backward.ExplicitBackward` of ``quantile_net`` or None, cached while

@@ -356,7 +356,7 @@ def test_acting_goes_through_the_explicit_forward_and_follows_a_replaced_layer()
     obs, _ = policy.obs_to_tensor(model.get_env().reset())
     taus = policy.acting_taus(obs.shape[0])  # (n_slots, n_tau_act): one row per sample
     with th.no_grad():
-        th.testing.assert_close(policy._acting_quantiles(obs, taus), policy.quantile_net(obs, taus))
+        th.testing.assert_close(policy._acting_values(obs, taus), policy.quantile_net(obs, taus).mean(dim=1))
     first = policy._explicit_forward()
     assert isinstance(first, ExplicitBackward)
     assert policy._explicit_forward() is first  # cached
@@ -364,8 +364,11 @@ def test_acting_goes_through_the_explicit_forward_and_follows_a_replaced_layer()
     second = policy._explicit_forward()
     assert second is not first and policy.quantile_net.head[2] in second.layers
     with th.no_grad():
-        th.testing.assert_close(policy._acting_quantiles(obs, taus), policy.quantile_net(obs, taus))
+        th.testing.assert_close(policy._acting_values(obs, taus), policy.quantile_net(obs, taus).mean(dim=1))
     policy.quantile_net.head[2] = nn.Tanh()  # a network it does not cover: the module acts
     assert policy._explicit_forward() is None
     with th.no_grad():
-        th.testing.assert_close(policy._acting_quantiles(obs, taus), policy.quantile_net(obs, taus), rtol=0, atol=0)
+        expected = policy.quantile_net(obs, taus).mean(dim=1)
+        th.testing.assert_close(policy._acting_values(obs, taus), expected, rtol=0, atol=0)
+        with pytest.raises(ValueError, match="taus must have shape"):
+            first.mean_quantiles(obs, taus[:1])
