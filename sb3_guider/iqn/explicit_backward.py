@@ -18,9 +18,8 @@ parameters that all require gradients. :func:`explicit_backward_for` says why an
 IQN then trains it through autograd as before.
 
 With ``IQN(compile_update=True)``, :meth:`ExplicitBackward.update` runs the whole gradient step (TD targets, loss and
-gradient, clipping, Adam on the optimizer's own state) as one ``torch.compile``d function. Acting with fractions per
-sample uses the eager forward pass, averaged over the fractions before the output layer
-(``IQNPolicy._acting_values``).
+gradient, clipping, Adam on the optimizer's own state) as one ``torch.compile``d function. Acting uses the eager
+forward pass, averaged over the fractions before the output layer (``IQNPolicy._acting_values``).
 """
 
 from __future__ import annotations
@@ -155,13 +154,14 @@ def _forward(
     The quantiles of ``features`` (the preprocessed, flattened observations) at ``taus`` ``(batch_size, n_tau)``, with
     every activation the backward pass needs (only the last of each part without ``keep_activations``: a forward
     pass alone then frees each activation once the next layer has read it, as a module forward under no_grad does,
-    and multiplies ``ψ(s)`` into ``φ(τ)`` in place).
+    and multiplies ``ψ(s)`` into ``φ(τ)`` in place). Without ``keep_activations``, ``taus`` may also be one row
+    ``(1, n_tau)`` for every sample: the fractions are then embedded once, as the module does.
 
     :param mean_over_taus: Return the mean of the quantiles over the fractions, ``(batch_size, n_actions)``, instead
         (the output layer is affine, so it is applied once to the mean of its inputs: one product of ``batch_size``
         rows instead of ``batch_size * n_tau`` and no mean over the outputs)
     """
-    batch_size, n_tau = taus.shape
+    batch_size, (tau_rows, n_tau) = features.shape[0], taus.shape  # tau_rows: batch_size, or 1 without activations
     n_encoders = len(shape.encoder_sizes)
     if n_encoders:
         inputs = list(features.split(list(shape.encoder_sizes), dim=1))
@@ -174,11 +174,11 @@ def _forward(
         output = _linear_relu(layer, torso_activations[-1])
         torso_activations = [*torso_activations, output] if keep_activations else [output]
     state_embedding = torso_activations[-1]  # (batch_size, embedding_dim)
-    cos = (taus.unsqueeze(-1) * cos_frequencies).cos_().view(batch_size * n_tau, -1)  # (batch_size * n_tau, n_cos)
-    tau_embedding = _linear_relu(weights[n_encoders + shape.n_torso], cos)  # (batch_size * n_tau, embedding_dim)
-    tau_embeddings = tau_embedding.view(batch_size, n_tau, -1)  # (batch_size, n_tau, embedding_dim)
-    if keep_activations:  # (the backward pass reads φ(τ))
-        hidden = state_embedding.unsqueeze(1) * tau_embeddings
+    cos = (taus.unsqueeze(-1) * cos_frequencies).cos_().view(tau_rows * n_tau, -1)  # (tau_rows * n_tau, n_cos)
+    tau_embedding = _linear_relu(weights[n_encoders + shape.n_torso], cos)  # (tau_rows * n_tau, embedding_dim)
+    tau_embeddings = tau_embedding.view(tau_rows, n_tau, -1)  # (tau_rows, n_tau, embedding_dim)
+    if keep_activations or tau_rows != batch_size:  # (the backward pass reads φ(τ); one row broadcasts)
+        hidden = state_embedding.unsqueeze(1) * tau_embeddings  # (batch_size, n_tau, embedding_dim)
     else:
         hidden = tau_embeddings.mul_(state_embedding.unsqueeze(1))
     head_activations = [hidden.view(batch_size * n_tau, -1)]
@@ -515,12 +515,12 @@ class ExplicitBackward:
         to the mean of its inputs over the fractions, see :func:`_forward`).
 
         :param obs: Observations, batch of ``batch_size``
-        :param taus: Fractions, shape ``(batch_size, n_tau)``
+        :param taus: Fractions, shape ``(batch_size, n_tau)``, or ``(1, n_tau)`` for every sample (embedded once)
         :return: The mean over the fractions of every action's quantiles, shape ``(batch_size, n_actions)``
         """
         batch_size = _batch_size(obs)
-        if taus.ndim != 2 or taus.shape[0] != batch_size:
-            raise ValueError(f"taus must have shape ({batch_size}, n_tau), got {tuple(taus.shape)}")
+        if taus.ndim != 2 or taus.shape[0] not in (1, batch_size):
+            raise ValueError(f"taus must have shape ({batch_size}, n_tau) or (1, n_tau), got {tuple(taus.shape)}")
         return self._run("mean_quantiles", self._features(obs), taus)
 
     @th.no_grad()

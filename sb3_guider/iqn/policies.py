@@ -474,13 +474,13 @@ class IQNPolicy(BasePolicy):
 
     def _acting_values(self, obs: PyTorchObs, taus: th.Tensor) -> th.Tensor:
         """
-        ``quantile_net(obs, taus).mean(dim=1)``. Without autograd and with fractions per sample, through
+        ``quantile_net(obs, taus).mean(dim=1)``. Without autograd, through
         :meth:`~sb3_guider.iqn.explicit_backward.ExplicitBackward.mean_quantiles` where it covers the network: the
         same values up to rounding, less dispatch and one product fewer (1.26-1.34 vs 1.41-1.53 ms for the K = 32
-        fractions of 21 robots here, interleaved). One row of fractions for all samples stays with the module, which
-        then embeds the fractions once.
+        fractions of 21 robots here, interleaved). One row of fractions for all samples is embedded once, as the
+        module does.
         """
-        if th.is_grad_enabled() or taus.shape[0] == 1:
+        if th.is_grad_enabled():
             return self.quantile_net(obs, taus).mean(dim=1)
         passes = self._explicit_forward()
         return self.quantile_net(obs, taus).mean(dim=1) if passes is None else passes.mean_quantiles(obs, taus)

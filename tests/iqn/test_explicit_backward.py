@@ -355,8 +355,13 @@ def test_acting_goes_through_the_explicit_forward_and_follows_a_replaced_layer()
     policy = model.policy
     obs, _ = policy.obs_to_tensor(model.get_env().reset())
     taus = policy.acting_taus(obs.shape[0])  # (n_slots, n_tau_act): one row per sample
+    shared_taus = policy.acting_taus(obs.shape[0], deterministic=True)  # (1, n_tau_act): one row for every sample
+    assert shared_taus.shape == (1, policy.n_tau_act)
     with th.no_grad():
         th.testing.assert_close(policy._acting_values(obs, taus), policy.quantile_net(obs, taus).mean(dim=1))
+        expected = policy.quantile_net(obs, shared_taus).mean(dim=1)
+        th.testing.assert_close(policy._acting_values(obs, shared_taus), expected)
+        assert not th.equal(expected[0], expected[1])  # (different observations, different values)
     first = policy._explicit_forward()
     assert isinstance(first, ExplicitBackward)
     assert policy._explicit_forward() is first  # cached
@@ -371,4 +376,4 @@ def test_acting_goes_through_the_explicit_forward_and_follows_a_replaced_layer()
         expected = policy.quantile_net(obs, taus).mean(dim=1)
         th.testing.assert_close(policy._acting_values(obs, taus), expected, rtol=0, atol=0)
         with pytest.raises(ValueError, match="taus must have shape"):
-            first.mean_quantiles(obs, taus[:1])
+            first.mean_quantiles(obs, th.cat([taus, taus[:1]]))  # one row too many
