@@ -365,6 +365,8 @@ def test_acting_goes_through_the_explicit_forward_and_follows_a_replaced_layer()
     first = policy._explicit_forward()
     assert isinstance(first, ExplicitBackward)
     assert policy._explicit_forward() is first  # cached
+    with th.no_grad():  # (one row of fractions goes through the explicit forward too)
+        assert th.equal(policy._acting_values(obs, shared_taus), first.mean_quantiles(obs, shared_taus))
     policy.quantile_net.head[2] = nn.Linear(156, 156)  # a new layer: new passes that read it
     second = policy._explicit_forward()
     assert second is not first and policy.quantile_net.head[2] in second.layers
