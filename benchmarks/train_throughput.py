@@ -3,8 +3,10 @@
 Everything issue 3 asks to be measured, on one torch thread unless ``--threads`` says otherwise:
 
 - ``grad_step_ms``: milliseconds per gradient step (replay sampling included) at batch 32 / 64 / 256 on a replay
-  buffer of real MultiRobotVecEnv transitions. IQN uses ``MultiRobotPolicy`` (Lin et al.'s network, N = N' = 8);
-  QR-DQN the same entity encoders and head (``MultiRobotExtractor`` + ``[156, 156]``) with as many quantiles (8).
+  buffer of real MultiRobotVecEnv transitions, the median of ``--windows`` windows of ``--updates`` steps, the
+  models interleaved window by window (one window moves by up to ±10 % with the machine's load). IQN uses
+  ``MultiRobotPolicy`` (Lin et al.'s network, N = N' = 8); QR-DQN the same entity encoders and head
+  (``MultiRobotExtractor`` + ``[156, 156]``) with as many quantiles (8).
   ``gemm_floor_ms`` is the time of the matrix products alone of one IQN step (online and target forward, backward),
   each product timed here on random tensors of its shape: no implementation of this network on this CPU in float32
   can do a step faster. ``IQN_autograd`` is the same IQN with ``explicit_backward=False`` (the update through
@@ -29,7 +31,7 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
 
 Ratios (``ratios``) are against the baseline measured in the same run, except those marked ``documented``.
 
-Usage: ``python benchmarks/train_throughput.py [--updates 200] [--threads 1] [--quick]``
+Usage: ``python benchmarks/train_throughput.py [--updates 200] [--windows 5] [--threads 1] [--quick]``
 """
 
 from __future__ import annotations
@@ -63,11 +65,17 @@ REFERENCE_DECISION_MS = {"1": 0.31, "12": 0.84}
 TIANSHOU_IQN_CARTPOLE_STEPS_PER_S = 546
 
 
-def grad_step_ms(model: OffPolicyAlgorithm, batch_size: int, n_updates: int) -> float:
-    model.train(gradient_steps=10, batch_size=batch_size)  # warm-up
-    start = time.perf_counter()
-    model.train(gradient_steps=n_updates, batch_size=batch_size)
-    return 1000.0 * (time.perf_counter() - start) / n_updates
+def grad_step_ms(models: dict[str, OffPolicyAlgorithm], batch_size: int, n_updates: int, n_windows: int) -> dict[str, float]:
+    """Median milliseconds per gradient step of every model over ``n_windows`` windows, interleaved window by window."""
+    for model in models.values():
+        model.train(gradient_steps=10, batch_size=batch_size)  # warm-up
+    windows: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(n_windows):
+        for name, model in models.items():
+            start = time.perf_counter()
+            model.train(gradient_steps=n_updates, batch_size=batch_size)
+            windows[name].append(1000.0 * (time.perf_counter() - start) / n_updates)
+    return {name: float(np.median(times)) for name, times in windows.items()}
 
 
 def multi_robot_models(seed: int) -> dict[str, OffPolicyAlgorithm]:
@@ -206,17 +214,25 @@ def learn_steps_per_s(make: Any, total_timesteps: int) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--updates", type=int, default=200, help="gradient steps timed per batch size")
+    parser.add_argument("--updates", type=int, default=200, help="gradient steps per timed window")
+    parser.add_argument("--windows", type=int, default=5, help="timed windows per batch size (the median is reported)")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[32, 64, 256])
     parser.add_argument("--learn-steps", type=int, default=6000, help="CartPole learn() steps per algorithm")
     parser.add_argument("--maritime-steps", type=int, default=1500, help="timed Maritime VecEnv steps per algorithm")
-    parser.add_argument("--repeats", type=int, default=2, help="learn() repetitions (the median is reported)")
+    parser.add_argument("--repeats", type=int, default=3, help="learn() repetitions (the median is reported)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="tiny sizes (a smoke test of the script, not a measurement)")
     args = parser.parse_args()
     if args.quick:
-        args.updates, args.batch_sizes, args.learn_steps, args.maritime_steps, args.repeats = 20, [32], 1200, 20, 1
+        args.updates, args.windows, args.batch_sizes, args.learn_steps, args.maritime_steps, args.repeats = (
+            20,
+            1,
+            [32],
+            1200,
+            20,
+            1,
+        )
     th.set_num_threads(args.threads)
 
     result: dict[str, Any] = {
@@ -230,11 +246,9 @@ def main() -> None:
     models = multi_robot_models(args.seed)
     for model in models.values():
         model.learn(3000)  # random-action transitions into the buffer (learning_starts is never reached)
-    for batch_size in args.batch_sizes:
-        for name, model in models.items():  # interleaved, so that machine noise hits both alike
-            result["grad_step_ms"].setdefault(name, {})[str(batch_size)] = round(
-                grad_step_ms(model, batch_size, args.updates), 3
-            )
+    for batch_size in args.batch_sizes:  # the models interleaved, so that machine noise hits them alike
+        for name, ms in grad_step_ms(models, batch_size, args.updates, args.windows).items():
+            result["grad_step_ms"].setdefault(name, {})[str(batch_size)] = round(ms, 3)
     iqn = models["IQN"]
     assert isinstance(iqn, IQN)
     result["gemm_floor_ms"] = {str(b): round(gemm_floor_ms(iqn.quantile_net, b, N_QUANTILES), 3) for b in args.batch_sizes}
