@@ -225,14 +225,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="tiny sizes (a smoke test of the script, not a measurement)")
     args = parser.parse_args()
     if args.quick:
-        args.updates, args.windows, args.batch_sizes, args.learn_steps, args.maritime_steps, args.repeats = (
-            20,
-            1,
-            [32],
-            1200,
-            20,
-            1,
-        )
+        vars(args).update(updates=20, windows=1, batch_sizes=[32], learn_steps=1200, maritime_steps=20, repeats=1)
     th.set_num_threads(args.threads)
 
     result: dict[str, Any] = {

@@ -480,10 +480,10 @@ class IQNPolicy(BasePolicy):
         fractions of 21 robots here, interleaved). One row of fractions for all samples is embedded once, as the
         module does.
         """
-        if th.is_grad_enabled():
+        passes = None if th.is_grad_enabled() else self._explicit_forward()
+        if passes is None:
             return self.quantile_net(obs, taus).mean(dim=1)
-        passes = self._explicit_forward()
-        return self.quantile_net(obs, taus).mean(dim=1) if passes is None else passes.mean_quantiles(obs, taus)
+        return passes.mean_quantiles(obs, taus)
 
     def _explicit_forward(self) -> Any:
         """The :class:`~sb3_guider.iqn.explicit_backward.ExplicitBackward` of ``quantile_net`` or None, cached while
