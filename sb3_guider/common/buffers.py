@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
@@ -422,3 +422,37 @@ def multi_robot_n_step_buffer(
         raise ValueError(f"n_steps={n_steps} disagrees with replay_buffer_kwargs['n_steps']={kwargs['n_steps']}")
     kwargs.setdefault("gamma", gamma)
     return replay_buffer_class, kwargs
+
+
+def sample_batches(
+    buffer: ReplayBuffer, batch_size: int, n_batches: int, env: VecNormalize | None = None
+) -> ReplayBufferSamples:
+    """
+    The ``n_batches`` batches that ``n_batches`` calls of ``buffer.sample(batch_size, env)`` in a row would return,
+    stacked along the first dimension (batch ``k`` in rows ``k * batch_size`` to ``(k + 1) * batch_size``).
+
+    Where ``buffer`` samples uniformly with SB3's ``ReplayBuffer.sample`` and its ``_get_samples`` draws nothing more
+    from the generator (SB3's own, and n-step, buffers with one env; the multi-robot buffers), the indices of all
+    the batches are drawn in one ``randint`` (numpy's legacy generator gives the same numbers in one draw as in
+    several) and gathered at once; other buffers are sampled ``n_batches`` times and the batches concatenated.
+
+    :param buffer: A replay buffer of ``Box`` observations
+    :param batch_size: The size of each batch
+    :param n_batches: How many batches
+    :param env: Passed to the sampling, to normalize the observations and rewards
+    """
+    if n_batches < 1:
+        raise ValueError(f"n_batches must be at least 1, got {n_batches}")
+    if isinstance(buffer, DictReplayBuffer):
+        raise TypeError(f"sample_batches takes a buffer of Box observations, not a {type(buffer).__name__}")
+    if type(buffer).sample is ReplayBuffer.sample and (
+        type(buffer)._get_samples in (MultiRobotReplayBuffer._get_samples, MultiRobotNStepReplayBuffer._get_samples)
+        or (type(buffer)._get_samples in (ReplayBuffer._get_samples, NStepReplayBuffer._get_samples) and buffer.n_envs == 1)
+    ):
+        return buffer.sample(n_batches * batch_size, env=env)
+    batches = [buffer.sample(batch_size, env=env) for _ in range(n_batches)]
+    if len(batches) == 1:
+        return batches[0]
+    first = batches[0]
+    fields = [name for name in first._fields if getattr(first, name) is not None]  # (discounts: None without n-step)
+    return first._replace(**{name: th.cat([getattr(batch, name) for batch in batches]) for name in fields})

@@ -284,20 +284,23 @@ class AdamState(NamedTuple):
     betas: tuple[float, float]
     eps: float
 
-    def step_scalars(self) -> th.Tensor:
+    def step_scalars(self, n_steps: int = 1) -> th.Tensor:
         """
-        ``(lr / (1 − β1^t), sqrt(1 − β2^t))`` for the coming step ``t``, computed as ``th.optim.Adam`` does (in
-        Python floats). A tensor, so that neither the step count nor a learning-rate schedule recompiles the
-        update, and computed here because inside the compiled update the powers would be recomputed for every
-        16 elements of every parameter.
+        ``(lr / (1 − β1^t), sqrt(1 − β2^t))`` for each of the coming ``n_steps`` steps ``t``, shape ``(n_steps, 2)``,
+        computed as ``th.optim.Adam`` does (in Python floats). A tensor, so that neither the step count nor a
+        learning-rate schedule recompiles the update, and computed here because inside the compiled update the powers
+        would be recomputed for every 16 elements of every parameter.
         """
-        step = float(self.steps[0]) + 1
+        first = float(self.steps[0]) + 1
         beta1, beta2 = self.betas
-        return th.tensor([self.lr / (1 - beta1**step), (1 - beta2**step) ** 0.5], dtype=th.float32)
+        return th.tensor(
+            [[self.lr / (1 - beta1**step), (1 - beta2**step) ** 0.5] for step in (first + k for k in range(n_steps))],
+            dtype=th.float32,
+        )
 
-    def count_step(self) -> None:
-        """Add the step just taken to every parameter's count (one in-place add on the tensor they view)."""
-        self.steps.add_(1)
+    def count_step(self, n_steps: int = 1) -> None:
+        """Add the ``n_steps`` steps just taken to every parameter's count (one in-place add on the tensor they view)."""
+        self.steps.add_(n_steps)
 
 
 def _step_counts(states: list[dict[str, Any]]) -> th.Tensor:
@@ -371,7 +374,7 @@ def _clip_and_adam(
     weights and ``adam``'s moments: the formulas of ``th.optim.Adam``'s single-tensor loop. The caller counts the
     step (:meth:`AdamState.count_step`).
 
-    :param step_scalars: :meth:`AdamState.step_scalars`
+    :param step_scalars: One row of :meth:`AdamState.step_scalars`, shape ``(2,)``
     """
     parameters = [tensor for pair in weights for tensor in pair]
     grads = [tensor for pair in gradients for tensor in pair]
@@ -562,32 +565,54 @@ class ExplicitBackward:
         discounts: th.Tensor | float,
         settings: UpdateSettings,
         adam: AdamState,
+        n_steps: int = 1,
     ) -> th.Tensor:
         """
-        A whole gradient step in one pass: the TD targets from ``target``'s network
-        (:func:`~sb3_guider.iqn.utils.td_targets`), the loss and gradient of :meth:`loss_and_gradients`, gradient
-        norm clipping and Adam's step, updating the parameters and ``adam``'s tensors in place. Compiled
-        (``compile=True``), the elementwise work of all of it fuses into a few loops between the matrix products and
-        nothing runs in Python between them. The gradients are not written into ``.grad``.
+        ``n_steps`` whole gradient steps, one after the other, on ``n_steps`` batches of ``batch_size`` stacked along
+        the first dimension of every input (step ``k`` reads rows ``k * batch_size`` to ``(k + 1) * batch_size``).
+        A step: the TD targets from ``target``'s network (:func:`~sb3_guider.iqn.utils.td_targets`), the loss and
+        gradient of :meth:`loss_and_gradients`, gradient norm clipping and Adam's step, updating the parameters and
+        ``adam``'s tensors in place. Compiled (``compile=True``), the elementwise work of a step fuses into a few loops
+        between the matrix products and nothing runs in Python between them; the observations of all the steps are
+        preprocessed and Adam's step scalars computed before the first, so that between two steps there is only the
+        next call (what runs between two compiled steps costs far more than alone: see the README's Performance
+        section). The gradients are not written into ``.grad``.
 
-        :param obs: Observations, batch of ``batch_size``
-        :param actions: Actions taken, shape ``(batch_size, 1)``
-        :param taus: Fractions of the online network, shape ``(batch_size, n_tau)``
+        :param obs: Observations, ``n_steps * batch_size`` of them
+        :param actions: Actions taken, shape ``(n_steps * batch_size, 1)``
+        :param taus: Fractions of the online network, shape ``(n_steps * batch_size, n_tau)``
         :param target: The target network's passes
         :param next_obs: Next observations
         :param target_taus: Fractions of the target network (see :func:`~sb3_guider.iqn.utils.td_targets`)
-        :param rewards: Rewards, shape ``(batch_size, 1)``
-        :param dones: Termination flags, shape ``(batch_size, 1)``
-        :param discounts: ``gamma``, or one discount per sample, shape ``(batch_size, 1)``
+        :param rewards: Rewards, shape ``(n_steps * batch_size, 1)``
+        :param dones: Termination flags, shape ``(n_steps * batch_size, 1)``
+        :param discounts: ``gamma``, or one discount per sample, shape ``(n_steps * batch_size, 1)``
         :param settings: The update's settings
         :param adam: The optimizer's state, from :func:`adam_state_for`
-        :return: The loss (a scalar tensor)
+        :param n_steps: The number of steps
+        :return: The loss of every step, shape ``(n_steps,)``
         """
+        n_rows = taus.shape[0]
+        if n_steps < 1 or n_rows % n_steps:
+            raise ValueError(f"{n_rows} rows do not split into n_steps={n_steps} equal batches")
+        batch_size = n_rows // n_steps
         target_weights = target.weights()
-        next_features = target._features(next_obs)
-        loss = self._run(
-            "update", self._features(obs), actions, taus, target_weights, next_features, target_taus, rewards, dones,
-            discounts, settings, adam, adam.step_scalars(),
+        per_step_discounts = discounts.split(batch_size) if isinstance(discounts, th.Tensor) else [discounts] * n_steps
+        steps = zip(
+            self._features(obs).split(batch_size), actions.split(batch_size), taus.split(batch_size),
+            target._features(next_obs).split(batch_size), target_taus.split(batch_size), rewards.split(batch_size),
+            dones.split(batch_size), per_step_discounts, adam.step_scalars(n_steps).unbind(),
+            strict=True,
         )  # fmt: skip
-        adam.count_step()
-        return loss
+        losses = []
+        try:
+            for step in steps:
+                features, step_actions, step_taus, next_features, step_target_taus, *transition, step_scalars = step
+                loss = self._run(
+                    "update", features, step_actions, step_taus, target_weights, next_features, step_target_taus,
+                    *transition, settings, adam, step_scalars,
+                )  # fmt: skip
+                losses.append(loss)
+        finally:  # (the steps taken count, even if a later one failed)
+            adam.count_step(len(losses))
+        return th.stack(losses)

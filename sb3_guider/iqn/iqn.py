@@ -24,7 +24,7 @@ from stable_baselines3.common.type_aliases import (
 )
 from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update, safe_mean
 
-from sb3_guider.common.buffers import is_multi_robot_n_step, multi_robot_n_step_buffer
+from sb3_guider.common.buffers import is_multi_robot_n_step, multi_robot_n_step_buffer, sample_batches
 from sb3_guider.common.learner_process import LearnerProcess
 from sb3_guider.common.risk import RiskAdapter
 from sb3_guider.iqn.explicit_backward import (
@@ -48,6 +48,9 @@ from sb3_guider.iqn.utils import quantile_huber_loss, td_targets
 SelfIQN = TypeVar("SelfIQN", bound="IQN")
 
 TARGET_MODES = ("per_tau_max", "greedy")
+#: With ``compile_update``, the batches of a round are sampled up to this many transitions at a time (see
+#: ``IQN._compiled_steps``): 16,384 rows of the Maritime observation are 5 MB with the next observations.
+_ROWS_PER_DRAW = 16_384
 
 
 def _check_positive_int(name: str, value: Any) -> None:
@@ -381,47 +384,10 @@ class IQN(OffPolicyAlgorithm):
         passes = self._explicit_passes(check_layers=True)
         adam = self._compiled_update_state(passes)
         settings = UpdateSettings(self.huber_kappa, self.n_tau_target, self.target_mode, self.max_grad_norm)
-        losses = []
-        for _ in range(gradient_steps):
-            # Sample replay buffer
-            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            # For n-step replay, discount factor is gamma**n_steps (when no early termination)
-            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-            n_samples = replay_data.rewards.shape[0]
-            if passes is not None and adam is not None:  # the whole step in one compiled pass
-                target_taus = self._target_taus(n_samples)  # (drawn in the same order as below)
-                taus = th.rand(n_samples, self.n_tau_train, device=self.device)  # (batch_size, n_tau_train)
-                loss = passes[0].update(
-                    replay_data.observations, replay_data.actions, taus, passes[1], replay_data.next_observations,
-                    target_taus, replay_data.rewards, replay_data.dones, discounts, settings, adam,
-                )  # fmt: skip
-                losses.append(loss.item())
-                continue
-
-            target_quantiles = self.target_quantiles(
-                replay_data.next_observations, replay_data.rewards, replay_data.dones, discounts
-            )
-
-            # Risk-neutral fractions of the online network, also passed to the loss
-            taus = th.rand(n_samples, self.n_tau_train, device=self.device)  # (batch_size, n_tau_train)
-            if passes is not None:  # the loss, and its gradient written into the parameters' .grad
-                loss = passes[0].loss_and_gradients(
-                    replay_data.observations, replay_data.actions, taus, target_quantiles, self.huber_kappa
-                )
-            else:
-                current_quantiles = self.quantile_net(replay_data.observations, taus)  # (batch_size, n_tau_train, n_actions)
-                actions = replay_data.actions.long().view(-1, 1, 1).expand(n_samples, self.n_tau_train, 1)
-                current_quantiles = current_quantiles.gather(dim=2, index=actions).squeeze(dim=2)  # (batch_size, n_tau_train)
-
-                # Sum over the online fractions, mean over the target fractions and the batch
-                loss = quantile_huber_loss(current_quantiles, target_quantiles, taus, kappa=self.huber_kappa)
-                self.policy.optimizer.zero_grad()
-                loss.backward()
-            losses.append(loss.item())
-            # Clip gradient norm
-            if self.max_grad_norm is not None:
-                th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
-            self.policy.optimizer.step()
+        if passes is not None and adam is not None:  # each step in one compiled pass
+            losses = self._compiled_steps(passes, adam, settings, gradient_steps, batch_size)
+        else:
+            losses = [self._step(passes, batch_size) for _ in range(gradient_steps)]
 
         # Increase update counter
         self._n_updates += gradient_steps
@@ -429,6 +395,80 @@ class IQN(OffPolicyAlgorithm):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", np.mean(losses))
         self.logger.record("train/quantile_loss", np.mean(losses))
+
+    def _compiled_steps(
+        self,
+        passes: tuple[ExplicitBackward, ExplicitBackward],
+        adam: AdamState,
+        settings: UpdateSettings,
+        gradient_steps: int,
+        batch_size: int,
+    ) -> list[float]:
+        """
+        A round of ``gradient_steps`` through the compiled update (:meth:`ExplicitBackward.update`), the batches and
+        fractions of up to ``_ROWS_PER_DRAW`` samples drawn at once (:func:`sample_batches`, :meth:`_step_fractions`:
+        the same draws, in the same order, as one step at a time), so that nothing runs between two compiled steps
+        but the next call; returns the losses.
+        """
+        losses: list[float] = []
+        steps_per_draw = max(1, _ROWS_PER_DRAW // batch_size)
+        for first in range(0, gradient_steps, steps_per_draw):
+            n_steps = min(steps_per_draw, gradient_steps - first)
+            replay_data = sample_batches(self.replay_buffer, batch_size, n_steps, env=self._vec_normalize_env)  # type: ignore[arg-type]
+            # For n-step replay, discount factor is gamma**n_steps (when no early termination)
+            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+            target_taus, taus = self._step_fractions(n_steps, batch_size)
+            losses += passes[0].update(
+                replay_data.observations, replay_data.actions, taus, passes[1], replay_data.next_observations,
+                target_taus, replay_data.rewards, replay_data.dones, discounts, settings, adam, n_steps=n_steps,
+            ).tolist()  # fmt: skip
+        return losses
+
+    def _step_fractions(self, n_steps: int, batch_size: int) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The target fractions (:meth:`_target_taus`) and then the online fractions of each of ``n_steps`` steps, drawn
+        in one call that fills them in the order of one step at a time (on the CPU generator, the same numbers):
+        ``(n_steps * batch_size, n_target)`` and ``(n_steps * batch_size, n_tau_train)``.
+        """
+        widths = [self.n_tau_target, *([self.n_tau_act] if self.target_mode == "greedy" else []), self.n_tau_train]
+        draws = th.rand(n_steps, batch_size * sum(widths), device=self.device)  # each row: one step's draws
+        parts = [part.reshape(n_steps, batch_size, width) for part, width in zip(
+            draws.split([batch_size * width for width in widths], dim=1), widths, strict=True
+        )]  # fmt: skip
+        target_taus = th.cat(parts[:-1], dim=2)  # (n_steps, batch_size, n_target): per sample, values then greedy
+        return target_taus.view(n_steps * batch_size, -1), parts[-1].reshape(n_steps * batch_size, self.n_tau_train)
+
+    def _step(self, passes: tuple[ExplicitBackward, ExplicitBackward] | None, batch_size: int) -> float:
+        """One gradient step in parts (the explicit passes or autograd, then ``optimizer.step()``); returns the loss."""
+        # Sample replay buffer
+        replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+        # For n-step replay, discount factor is gamma**n_steps (when no early termination)
+        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+        n_samples = replay_data.rewards.shape[0]
+        target_quantiles = self.target_quantiles(
+            replay_data.next_observations, replay_data.rewards, replay_data.dones, discounts
+        )
+
+        # Risk-neutral fractions of the online network, also passed to the loss
+        taus = th.rand(n_samples, self.n_tau_train, device=self.device)  # (batch_size, n_tau_train)
+        if passes is not None:  # the loss, and its gradient written into the parameters' .grad
+            loss = passes[0].loss_and_gradients(
+                replay_data.observations, replay_data.actions, taus, target_quantiles, self.huber_kappa
+            )
+        else:
+            current_quantiles = self.quantile_net(replay_data.observations, taus)  # (batch_size, n_tau_train, n_actions)
+            actions = replay_data.actions.long().view(-1, 1, 1).expand(n_samples, self.n_tau_train, 1)
+            current_quantiles = current_quantiles.gather(dim=2, index=actions).squeeze(dim=2)  # (batch_size, n_tau_train)
+
+            # Sum over the online fractions, mean over the target fractions and the batch
+            loss = quantile_huber_loss(current_quantiles, target_quantiles, taus, kappa=self.huber_kappa)
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+        # Clip gradient norm
+        if self.max_grad_norm is not None:
+            th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
+        self.policy.optimizer.step()
+        return loss.item()
 
     def predict(
         self,

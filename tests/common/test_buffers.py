@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 
 from sb3_guider import MultiRobotDictReplayBuffer, MultiRobotReplayBuffer
+from sb3_guider.common.buffers import MultiRobotNStepReplayBuffer, sample_batches
 
 OBS = spaces.Box(-np.inf, np.inf, (3,), np.float32)
 ACT = spaces.Discrete(9)
@@ -94,3 +95,60 @@ def test_dict_variant():
     np.testing.assert_array_equal(buffer.observations["ego"][:2, 0], [[0, 1], [4, 5]])
     np.testing.assert_array_equal(buffer.actions[:2, 0, 0], [1, 3])
     assert buffer.sample(4).observations["ego"].shape == (4, 2)
+
+
+def _sb3_buffer(buffer_class, n_envs, **kwargs):
+    buffer = buffer_class(100, OBS, ACT, device="cpu", n_envs=n_envs, **kwargs)
+    rng = np.random.default_rng(0)
+    for step in range(30):
+        obs = rng.normal(size=(n_envs, 3)).astype(np.float32)
+        infos = [{"TimeLimit.truncated": step % 7 == 6}] * n_envs
+        buffer.add(obs, obs + 1, rng.integers(9, size=n_envs), rng.normal(size=n_envs), np.full(n_envs, step % 5 == 4), infos)
+    return buffer
+
+
+def _multi_robot_buffer(buffer_class, **kwargs):
+    buffer = buffer_class(100, OBS, ACT, device="cpu", n_envs=4, **kwargs)
+    for step in range(12):
+        add_step(buffer, step, [True, step % 2 == 0, True, True], truncated=[step == 5, False, False, False])
+    return buffer
+
+
+@pytest.mark.parametrize(
+    ("make", "n_draws"),
+    [
+        (lambda: _multi_robot_buffer(MultiRobotReplayBuffer), 1),
+        (lambda: _multi_robot_buffer(MultiRobotNStepReplayBuffer, n_steps=3), 1),
+        (lambda: _sb3_buffer(ReplayBuffer, 1), 1),
+        (lambda: _sb3_buffer(NStepReplayBuffer, 1, n_steps=3), 1),
+        (lambda: _sb3_buffer(ReplayBuffer, 2), 5),  # (it draws an env per sample: sampled batch by batch)
+    ],
+)
+def test_sample_batches_returns_what_as_many_samples_would(make, n_draws):
+    buffer = make()
+    np.random.seed(2)  # noqa: NPY002  (SB3 buffers sample from the legacy global generator)
+    expected = [buffer.sample(8) for _ in range(5)]
+    after = np.random.rand()  # noqa: NPY002
+    draws = []
+    sample = buffer.sample
+    buffer.sample = lambda batch_size, env=None: draws.append(batch_size) or sample(batch_size, env)
+    np.random.seed(2)  # noqa: NPY002
+    stacked = sample_batches(buffer, 8, 5)
+    assert after == np.random.rand()  # noqa: NPY002  (the same draws from the generator)
+    assert draws == ([40] if n_draws == 1 else [8] * 5)
+    for name, tensor in stacked._asdict().items():
+        parts = [getattr(batch, name) for batch in expected]
+        if parts[0] is None:
+            assert tensor is None, name
+            continue
+        th.testing.assert_close(tensor, th.cat(parts), rtol=0, atol=0, msg=name)
+    assert stacked.observations.shape == (40, 3)
+
+
+def test_sample_batches_refuses_what_it_cannot_stack():
+    with pytest.raises(ValueError, match="n_batches must be at least 1, got 0"):
+        sample_batches(_multi_robot_buffer(MultiRobotReplayBuffer), 8, 0)
+    dict_space = spaces.Dict({"a": OBS})
+    buffer = MultiRobotDictReplayBuffer(10, dict_space, ACT, device="cpu", n_envs=1)
+    with pytest.raises(TypeError, match="a buffer of Box observations, not a MultiRobotDictReplayBuffer"):
+        sample_batches(buffer, 8, 2)

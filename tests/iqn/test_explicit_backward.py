@@ -12,9 +12,11 @@ from sb3_guider import MultiRobotReplayBuffer
 from sb3_guider.common.learner_process import _FlatParameters
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
+from sb3_guider.iqn import iqn as iqn_module
 from sb3_guider.iqn.explicit_backward import (
     AdamState,
     ExplicitBackward,
+    UpdateSettings,
     _clip_and_adam,
     _loss_and_gradients,
     _quantiles,
@@ -244,7 +246,7 @@ def test_clip_and_adam_equals_clip_grad_norm_and_adam(max_grad_norm):
         grads = dict(zip([id(p) for p in model.quantile_net.parameters()], gradients, strict=True))
         layer_grads = [(grads[id(layer.weight)], grads[id(layer.bias)]) for layer in passes.layers]
         with th.no_grad():
-            _clip_and_adam(passes.weights(), layer_grads, adam, adam.step_scalars(), max_grad_norm)
+            _clip_and_adam(passes.weights(), layer_grads, adam, adam.step_scalars()[0], max_grad_norm)
         adam.count_step()
 
     for (name, expected), parameter in zip(
@@ -348,6 +350,53 @@ def test_the_compiled_update_trains_like_the_eager_one(target_mode, n_steps):
         state, expected_state = compiled.policy.optimizer.state[a], eager.policy.optimizer.state[b]
         assert state["step"] == expected_state["step"] == 15
         th.testing.assert_close(state["exp_avg"], expected_state["exp_avg"], rtol=1e-4, atol=1e-7, msg=name)
+
+
+@pytest.mark.skipif(not _has_c_compiler(), reason="torch.compile needs a C++ compiler")
+def test_a_round_drawn_in_parts_trains_like_one_drawn_at_once(monkeypatch):
+    """The compiled round's batches and fractions are drawn ``_ROWS_PER_DRAW`` rows at a time: 15 steps in 4 parts."""
+    models = []
+    for rows_per_draw in (4 * 16, iqn_module._ROWS_PER_DRAW):
+        monkeypatch.setattr(iqn_module, "_ROWS_PER_DRAW", rows_per_draw)
+        model = _fill(_multi_robot_model(compile_update=True, target_mode="greedy", n_tau_act=4, learning_rate=1e-3))
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        th.manual_seed(3)
+        model.train(gradient_steps=15, batch_size=16)
+        models.append(model)
+    assert models[0].logger.name_to_value["train/loss"] == models[1].logger.name_to_value["train/loss"]
+    for a, b in zip(models[0].quantile_net.parameters(), models[1].quantile_net.parameters(), strict=True):
+        assert th.equal(a, b)
+    steps = models[0]._compiled_update_state(models[0]._explicit_passes()).steps
+    assert steps.tolist() == [15.0] * len(steps)
+
+
+def test_the_fractions_of_a_round_are_drawn_as_one_step_at_a_time():
+    model = _multi_robot_model(target_mode="greedy", n_tau_train=3, n_tau_target=5, n_tau_act=4)
+    th.manual_seed(0)
+    expected = [(model._target_taus(6), th.rand(6, 3)) for _ in range(4)]
+    th.manual_seed(0)
+    target_taus, taus = model._step_fractions(4, 6)
+    assert target_taus.shape == (24, 9) and taus.shape == (24, 3)
+    assert th.equal(target_taus, th.cat([target for target, _ in expected]))
+    assert th.equal(taus, th.cat([online for _, online in expected]))
+    after = th.rand(1)
+    th.manual_seed(0)
+    th.rand(4 * 6 * (9 + 3))
+    assert th.equal(after, th.rand(1))  # nothing more was drawn
+
+
+def test_the_update_refuses_rows_that_do_not_split_into_its_steps():
+    model = _fill(_multi_robot_model())
+    passes = explicit_backward_for(model.quantile_net), explicit_backward_for(model.quantile_net_target)
+    adam = adam_state_for(model.policy.optimizer, passes[0].layers)
+    data = model.replay_buffer.sample(10)
+    settings = UpdateSettings(1.0, model.n_tau_target, model.target_mode, 0.5)
+    with pytest.raises(ValueError, match="10 rows do not split into n_steps=3 equal batches"):
+        passes[0].update(
+            data.observations, data.actions, th.rand(10, 8), passes[1], data.next_observations, th.rand(10, 8),
+            data.rewards, data.dones, 0.99, settings, adam, n_steps=3,
+        )  # fmt: skip
+    assert adam.steps.tolist() == [0.0] * len(adam.steps)  # nothing was counted
 
 
 def test_acting_goes_through_the_explicit_forward_and_follows_a_replaced_layer():
