@@ -324,20 +324,23 @@ def _step_counts(states: list[dict[str, Any]]) -> th.Tensor:
     return base
 
 
-def adam_state_for(optimizer: th.optim.Optimizer, layers: list[nn.Linear]) -> AdamState | str:
+_ADAM_STATE_KEYS = {"step", "exp_avg", "exp_avg_sq"}
+
+
+def adam_state_for(optimizer: th.optim.Optimizer, parameters: list[nn.Parameter]) -> AdamState | str:
     """
-    The state of ``optimizer`` for ``layers``, creating it as Adam does at its first step, or a sentence saying why
-    :func:`_clip_and_adam` would not do what ``optimizer.step()`` does.
+    The state of ``optimizer`` for ``parameters``, creating it as Adam does at its first step, or a sentence saying
+    why :func:`_clip_and_adam` would not do what ``optimizer.step()`` does. Called once per ``train()`` round (~15 us).
 
     :param optimizer: The online network's optimizer
-    :param layers: The online network's layers (:attr:`ExplicitBackward.layers`)
+    :param parameters: The online network's parameters, weight and bias of every layer
+        (:attr:`ExplicitBackward.parameters`)
     """
     if type(optimizer) is not th.optim.Adam:
         return f"the optimizer is {type(optimizer).__name__}, not Adam"
     if len(optimizer.param_groups) != 1:
         return "the optimizer has more than one parameter group"
     group = optimizer.param_groups[0]
-    parameters = [parameter for layer in layers for parameter in (layer.weight, layer.bias)]
     if len(group["params"]) != len(parameters) or {id(p) for p in group["params"]} != {id(p) for p in parameters}:
         return "the optimizer's parameters are not the online network's"
     options = [key for key in ("weight_decay", "amsgrad", "maximize", "differentiable") if group[key]]
@@ -350,10 +353,11 @@ def adam_state_for(optimizer: th.optim.Optimizer, layers: list[nn.Linear]) -> Ad
             state["step"] = th.zeros((), dtype=th.float32, device=step_device or parameter.device)
             state["exp_avg"] = th.zeros_like(parameter, memory_format=th.preserve_format)
             state["exp_avg_sq"] = th.zeros_like(parameter, memory_format=th.preserve_format)
-    if not all(state.keys() == {"step", "exp_avg", "exp_avg_sq"} for state in states):
+    if not all(state.keys() == _ADAM_STATE_KEYS for state in states):
         return "the optimizer's state is not Adam's for every parameter"
     steps = _step_counts(states)
-    if not bool((steps == steps[0]).all()):
+    counts = steps.tolist()  # (in Python: a third of the time of a comparison of tensors)
+    if counts.count(counts[0]) != len(counts):
         return "the optimizer's parameters have taken different numbers of steps"
     moments = [[state[key] for state in states] for key in ("exp_avg", "exp_avg_sq")]
     return AdamState(
@@ -460,6 +464,8 @@ class ExplicitBackward:
         self.shape = _Shape(encoder_sizes, len(torso), len(head))
         self.layers = [*encoders, *torso, tau_embedding, *head]
         self._weights: Weights = [(layer.weight, layer.bias) for layer in self.layers]
+        #: Weight and bias of every layer, in the order of :attr:`layers`
+        self.parameters: list[nn.Parameter] = [parameter for pair in self._weights for parameter in pair]  # type: ignore[misc]
         # No size asserts: Dynamo's guards already check every input's size and stride (~3 % of a batch-32 update).
         # A C++ wrapper: the compiled code's ~60 kernel and product calls are made from C++, not Python (~5 % of a
         # batch-32 update; the same compile time)
@@ -597,11 +603,14 @@ class ExplicitBackward:
             raise ValueError(f"{n_rows} rows do not split into n_steps={n_steps} equal batches")
         batch_size = n_rows // n_steps
         target_weights = target.weights()
-        per_step_discounts = discounts.split(batch_size) if isinstance(discounts, th.Tensor) else [discounts] * n_steps
+
+        def per_step(tensor: th.Tensor) -> tuple[th.Tensor, ...]:
+            return (tensor,) if n_steps == 1 else tensor.split(batch_size)  # (one step, the usual round: no views)
+
+        per_step_discounts = per_step(discounts) if isinstance(discounts, th.Tensor) else (discounts,) * n_steps
         steps = zip(
-            self._features(obs).split(batch_size), actions.split(batch_size), taus.split(batch_size),
-            target._features(next_obs).split(batch_size), target_taus.split(batch_size), rewards.split(batch_size),
-            dones.split(batch_size), per_step_discounts, adam.step_scalars(n_steps).unbind(),
+            per_step(self._features(obs)), per_step(actions), per_step(taus), per_step(target._features(next_obs)),
+            per_step(target_taus), per_step(rewards), per_step(dones), per_step_discounts, adam.step_scalars(n_steps),
             strict=True,
         )  # fmt: skip
         losses = []
@@ -615,4 +624,4 @@ class ExplicitBackward:
                 losses.append(loss)
         finally:  # (the steps taken count, even if a later one failed)
             adam.count_step(len(losses))
-        return th.stack(losses)
+        return losses[0].view(1) if n_steps == 1 else th.stack(losses)

@@ -38,10 +38,10 @@ from sb3_guider.iqn.policies import (
     CnnPolicy,
     ImplicitQuantileNetwork,
     IQNPolicy,
+    LayerWatch,
     MlpPolicy,
     MultiInputPolicy,
     MultiRobotPolicy,
-    parameter_ids,
 )
 from sb3_guider.iqn.utils import quantile_huber_loss, td_targets
 
@@ -393,8 +393,9 @@ class IQN(OffPolicyAlgorithm):
         self._n_updates += gradient_steps
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/loss", np.mean(losses))
-        self.logger.record("train/quantile_loss", np.mean(losses))
+        loss = np.mean(losses)
+        self.logger.record("train/loss", loss)
+        self.logger.record("train/quantile_loss", loss)
 
     def _compiled_steps(
         self,
@@ -432,11 +433,12 @@ class IQN(OffPolicyAlgorithm):
         """
         widths = [self.n_tau_target, *([self.n_tau_act] if self.target_mode == "greedy" else []), self.n_tau_train]
         draws = th.rand(n_steps, batch_size * sum(widths), device=self.device)  # each row: one step's draws
-        parts = [part.reshape(n_steps, batch_size, width) for part, width in zip(
-            draws.split([batch_size * width for width in widths], dim=1), widths, strict=True
-        )]  # fmt: skip
-        target_taus = th.cat(parts[:-1], dim=2)  # (n_steps, batch_size, n_target): per sample, values then greedy
-        return target_taus.view(n_steps * batch_size, -1), parts[-1].reshape(n_steps * batch_size, self.n_tau_train)
+        blocks = draws.split([batch_size * width for width in widths], dim=1)
+        # (n_steps * batch_size, width) each: views for one step, copies for more
+        fractions = [block.reshape(n_steps * batch_size, width) for block, width in zip(blocks, widths, strict=True)]
+        # Per sample, the values' fractions then the greedy ones
+        target_taus = fractions[0] if len(fractions) == 2 else th.cat(fractions[:-1], dim=1)
+        return target_taus, fractions[-1]
 
     def _step(self, passes: tuple[ExplicitBackward, ExplicitBackward] | None, batch_size: int) -> float:
         """One gradient step in parts (the explicit passes or autograd, then ``optimizer.step()``); returns the loss."""
@@ -613,20 +615,20 @@ class IQN(OffPolicyAlgorithm):
         The online and target networks' :class:`ExplicitBackward`, or None to train through autograd; cached per
         network object.
 
-        :param check_layers: Also rebuild them if a layer inside a network was replaced (listing the parameters costs
-            ~25 us, so ``train()`` checks once per round, not at every step)
+        :param check_layers: Also rebuild them if a layer inside a network was replaced (:class:`LayerWatch`;
+            ``train()`` checks once per round)
         """
         if not self.explicit_backward:
             return None
         networks = (self.quantile_net, self.quantile_net_target)
         key = (*networks, self.compile_update)
         cached = getattr(self, "_explicit_cache", None)
-        if cached is not None and cached[0] == key and not (check_layers and cached[1] != parameter_ids(networks)):
+        if cached is not None and cached[0] == key and not (check_layers and cached[1].changed()):
             return cached[2]
         online = explicit_backward_for(networks[0], compile=self.compile_update)
         target = explicit_backward_for(networks[1], compile=self.compile_update)
         passes = (online, target) if isinstance(online, ExplicitBackward) and isinstance(target, ExplicitBackward) else None
-        self._explicit_cache = (key, parameter_ids(networks), passes)
+        self._explicit_cache = (key, LayerWatch(networks), passes)
         return passes
 
     def _compiled_update_state(self, passes: tuple[ExplicitBackward, ExplicitBackward] | None) -> AdamState | None:
@@ -637,7 +639,7 @@ class IQN(OffPolicyAlgorithm):
         """
         if not self.compile_update or passes is None:
             return None
-        adam = adam_state_for(self.policy.optimizer, passes[0].layers)
+        adam = adam_state_for(self.policy.optimizer, passes[0].parameters)
         return adam if isinstance(adam, AdamState) else None
 
     def _optimized_parameters(self) -> list[th.nn.Parameter]:

@@ -245,6 +245,42 @@ def parameter_ids(networks: Iterable[nn.Module]) -> tuple[int, ...]:
     return tuple(ids)
 
 
+_registrations = [0]  # submodules and parameters that any module registered since this module was imported
+
+
+def _count_registration(module: nn.Module, name: str, value: Any) -> None:
+    _registrations[0] += 1
+
+
+# Assigning a submodule or a parameter to a module (``net.head[0] = nn.Linear(...)``, ``layer.weight = Parameter(...)``,
+# ``load_state_dict(assign=True)``) calls these hooks: a count that did not move means nothing was replaced anywhere
+nn.modules.module.register_module_module_registration_hook(_count_registration)
+nn.modules.module.register_module_parameter_registration_hook(_count_registration)
+
+
+class LayerWatch:
+    """
+    Notices a layer or parameter replaced inside ``networks``: :meth:`changed` lists their parameters again
+    (:func:`parameter_ids`) only after torch registered a submodule or parameter in any module (counted by global
+    registration hooks), so that checking costs ~0.3 us instead of ~12 us per network.
+
+    :param networks: The networks to watch
+    """
+
+    def __init__(self, networks: Iterable[nn.Module]) -> None:
+        self.networks = tuple(networks)
+        self._registrations = _registrations[0]
+        self._ids = parameter_ids(self.networks)
+
+    def changed(self) -> bool:
+        """Whether a parameter of the networks is another object than at the last call (or at construction)."""
+        if _registrations[0] == self._registrations:
+            return False
+        self._registrations = _registrations[0]
+        ids, self._ids = self._ids, parameter_ids(self.networks)
+        return ids != self._ids
+
+
 def _default_arch(features_extractor_class: type[BaseFeaturesExtractor]) -> tuple[list[int], list[int]]:
     """Default ``(torso_arch, net_arch)`` for a features extractor."""
     if issubclass(features_extractor_class, MultiRobotExtractor):
@@ -487,15 +523,14 @@ class IQNPolicy(BasePolicy):
 
     def _explicit_forward(self) -> Any:
         """The :class:`~sb3_guider.iqn.explicit_backward.ExplicitBackward` of ``quantile_net`` or None, cached while
-        the network and its parameters stay the same objects (checked at every call: ~12 us)."""
+        the network and its parameters stay the same objects (checked at every call, see :class:`LayerWatch`)."""
         from sb3_guider.iqn.explicit_backward import ExplicitBackward, explicit_backward_for  # (imports this module)
 
         net = self.quantile_net
-        ids = parameter_ids((net,))
         cached = getattr(self, "_explicit_forward_cache", None)
-        if cached is None or cached[0] is not net or cached[1] != ids:
+        if cached is None or cached[0] is not net or cached[1].changed():
             passes = explicit_backward_for(net)
-            cached = (net, ids, passes if isinstance(passes, ExplicitBackward) else None)
+            cached = (net, LayerWatch((net,)), passes if isinstance(passes, ExplicitBackward) else None)
             self._explicit_forward_cache = cached
         return cached[2]
 

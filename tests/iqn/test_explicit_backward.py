@@ -24,6 +24,7 @@ from sb3_guider.iqn.explicit_backward import (
     adam_state_for,
     explicit_backward_for,
 )
+from sb3_guider.iqn.policies import LayerWatch
 from sb3_guider.iqn.utils import quantile_huber_loss
 from tests.iqn.test_iqn import _one_thread, multi_robot_venv  # noqa: F401  (_one_thread: an autouse fixture)
 
@@ -241,7 +242,7 @@ def test_clip_and_adam_equals_clip_grad_norm_and_adam(max_grad_norm):
             th.nn.utils.clip_grad_norm_(list(reference.quantile_net.parameters()), max_grad_norm)
         reference.policy.optimizer.step()
 
-        adam = adam_state_for(model.policy.optimizer, passes.layers)
+        adam = adam_state_for(model.policy.optimizer, passes.parameters)
         assert isinstance(adam, AdamState)
         grads = dict(zip([id(p) for p in model.quantile_net.parameters()], gradients, strict=True))
         layer_grads = [(grads[id(layer.weight)], grads[id(layer.bias)]) for layer in passes.layers]
@@ -263,11 +264,10 @@ def test_clip_and_adam_equals_clip_grad_norm_and_adam(max_grad_norm):
 
 def test_the_step_counts_are_one_tensor_that_adam_and_a_loaded_state_keep_counting():
     model = _multi_robot_model()
-    layers = explicit_backward_for(model.quantile_net).layers
+    parameters = explicit_backward_for(model.quantile_net).parameters
     optimizer = model.policy.optimizer
-    adam = adam_state_for(optimizer, layers)
+    adam = adam_state_for(optimizer, parameters)
     assert isinstance(adam, AdamState)
-    parameters = [p for layer in layers for p in (layer.weight, layer.bias)]
     assert all(optimizer.state[p]["step"]._base is adam.steps for p in parameters)
     adam.count_step()
     assert [float(optimizer.state[p]["step"]) for p in parameters] == [1.0] * len(parameters)
@@ -278,7 +278,7 @@ def test_the_step_counts_are_one_tensor_that_adam_and_a_loaded_state_keep_counti
 
     restored = th.optim.Adam(model.quantile_net.parameters())
     restored.load_state_dict(copy.deepcopy(optimizer.state_dict()))
-    again = adam_state_for(restored, layers)
+    again = adam_state_for(restored, parameters)
     assert isinstance(again, AdamState) and again.steps is not adam.steps
     again.count_step()
     assert [float(restored.state[p]["step"]) for p in parameters] == [3.0] * len(parameters)
@@ -298,7 +298,7 @@ def test_the_whole_update_compiles_only_for_plain_adam(optimizer_class, optimize
     model = _multi_robot_model(compile_update=True, policy_kwargs=policy_kwargs)
     passes = model._explicit_passes()
     assert passes is not None
-    assert reason in adam_state_for(model.policy.optimizer, passes[0].layers)
+    assert reason in adam_state_for(model.policy.optimizer, passes[0].parameters)
     assert model._compiled_update_state(passes) is None  # the compiled passes, then optimizer.step()
     assert _FlatParameters.applies(model) == (optimizer_class is th.optim.Adam)
 
@@ -310,17 +310,17 @@ def test_a_learner_process_keeps_the_per_parameter_layout_for_the_compiled_updat
 
 def test_adam_state_for_refuses_what_adam_would_not_do_alike():
     model = _multi_robot_model()
-    layers = explicit_backward_for(model.quantile_net).layers
+    parameters = explicit_backward_for(model.quantile_net).parameters
     optimizer = model.policy.optimizer
-    adam = adam_state_for(optimizer, layers)
+    adam = adam_state_for(optimizer, parameters)
     assert isinstance(adam, AdamState)  # a fresh optimizer: the state Adam's first step creates
     assert all(float(step) == 0 for step in adam.steps)
     assert all(not exp_avg.any() for pair in adam.exp_avgs for exp_avg in pair)
-    optimizer.state[layers[0].weight]["step"] += 1
-    assert adam_state_for(optimizer, layers) == "the optimizer's parameters have taken different numbers of steps"
+    optimizer.state[parameters[0]]["step"] += 1
+    assert adam_state_for(optimizer, parameters) == "the optimizer's parameters have taken different numbers of steps"
     optimizer.add_param_group({"params": [th.nn.Parameter(th.zeros(2))]})
-    assert adam_state_for(optimizer, layers) == "the optimizer has more than one parameter group"
-    assert adam_state_for(th.optim.Adam(layers[0].parameters()), layers) == (
+    assert adam_state_for(optimizer, parameters) == "the optimizer has more than one parameter group"
+    assert adam_state_for(th.optim.Adam(parameters[:2]), parameters) == (
         "the optimizer's parameters are not the online network's"
     )
 
@@ -388,7 +388,7 @@ def test_the_fractions_of_a_round_are_drawn_as_one_step_at_a_time():
 def test_the_update_refuses_rows_that_do_not_split_into_its_steps():
     model = _fill(_multi_robot_model())
     passes = explicit_backward_for(model.quantile_net), explicit_backward_for(model.quantile_net_target)
-    adam = adam_state_for(model.policy.optimizer, passes[0].layers)
+    adam = adam_state_for(model.policy.optimizer, passes[0].parameters)
     data = model.replay_buffer.sample(10)
     settings = UpdateSettings(1.0, model.n_tau_target, model.target_mode, 0.5)
     with pytest.raises(ValueError, match="10 rows do not split into n_steps=3 equal batches"):
@@ -397,6 +397,20 @@ def test_the_update_refuses_rows_that_do_not_split_into_its_steps():
             data.rewards, data.dones, 0.99, settings, adam, n_steps=3,
         )  # fmt: skip
     assert adam.steps.tolist() == [0.0] * len(adam.steps)  # nothing was counted
+
+
+def test_a_layer_watch_notices_a_replaced_layer_or_parameter_and_nothing_else():
+    net = _multi_robot_model().quantile_net
+    watch = LayerWatch((net,))
+    assert not watch.changed()
+    nn.Linear(3, 3)  # registers parameters elsewhere: the ids are listed again, and are the same
+    net.head[0].weight.data.mul_(2.0)  # (in place: the same objects)
+    assert not watch.changed()
+    net.head[2] = nn.Linear(156, 156)
+    assert watch.changed()
+    assert not watch.changed()  # (compared with the last call)
+    net.head[2].bias = nn.Parameter(th.zeros(156))
+    assert watch.changed()
 
 
 def test_acting_goes_through_the_explicit_forward_and_follows_a_replaced_layer():
