@@ -13,7 +13,12 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
   autograd instead of :mod:`sb3_guider.iqn.explicit_backward`), ``IQN_compiled`` with ``compile_update=True``
   (the whole gradient step through ``torch.compile``; compiled before the timing). The reference (Lin et al.'s
   ``Agent.train()``) is *documented*: 4.40 ms at batch 32 on one thread of this machine
-  (``shared/docs/reference_lin_stack.md`` §8c), not measured by this script.
+  (``shared/docs/reference_lin_stack.md`` §8c), not measured by this script. ``train()`` with ``compile_update``
+  draws the batches of a round at once (``IQN._compiled_steps``), which one step per call cannot:
+  ``grad_step_one_per_call_ms`` times ``train(gradient_steps=1)`` calls at batch 32 (what a run with one update per
+  round sees, and what one ``Agent.train()`` call of the reference is), and ``pure_update_ms`` the compiled update
+  alone on one pre-built batch, called back to back (the reference's documented "pure update on pre-built
+  tensors": 3.85 ms).
 - ``decision_ms``: one deterministic ``predict`` (K = 32 fractions) for a batch of 1 and of 12 robots; the
   reference's documented 0.31 ms (1 robot) and 0.84 ms (12 robots in one forward).
 - ``maritime_learn``: transitions (slot steps) per second of ``learn()`` on the Maritime curriculum's first stage
@@ -56,26 +61,57 @@ from torch import nn  # noqa: E402
 from guider_envs import ScenarioConfig, paper_curriculum  # noqa: E402
 from sb3_guider import MultiRobotReplayBuffer, MultiRobotVecEnv  # noqa: E402
 from sb3_guider.iqn import IQN  # noqa: E402
+from sb3_guider.iqn.explicit_backward import UpdateSettings  # noqa: E402
 from sb3_guider.iqn.policies import ImplicitQuantileNetwork, MultiRobotExtractor  # noqa: E402
 
 N_QUANTILES = 8
 #: Documented elsewhere, not measured here (see the module docstring).
 REFERENCE_GRAD_STEP_MS_B32 = 4.40
+REFERENCE_PURE_UPDATE_MS_B32 = 3.85  # the same without its replay sampling, on pre-built tensors
 REFERENCE_DECISION_MS = {"1": 0.31, "12": 0.84}
 TIANSHOU_IQN_CARTPOLE_STEPS_PER_S = 546
 
 
-def grad_step_ms(models: dict[str, OffPolicyAlgorithm], batch_size: int, n_updates: int, n_windows: int) -> dict[str, float]:
-    """Median milliseconds per gradient step of every model over ``n_windows`` windows, interleaved window by window."""
+def grad_step_ms(
+    models: dict[str, OffPolicyAlgorithm], batch_size: int, n_updates: int, n_windows: int, steps_per_call: int | None = None
+) -> dict[str, float]:
+    """
+    Median milliseconds per gradient step of every model over ``n_windows`` windows of ``n_updates`` steps,
+    interleaved window by window: ``train(gradient_steps=n_updates)`` once per window, or ``steps_per_call`` steps
+    per ``train()`` call.
+    """
+    per_call = steps_per_call or n_updates
     for model in models.values():
         model.train(gradient_steps=10, batch_size=batch_size)  # warm-up
     windows: dict[str, list[float]] = {name: [] for name in models}
     for _ in range(n_windows):
         for name, model in models.items():
             start = time.perf_counter()
-            model.train(gradient_steps=n_updates, batch_size=batch_size)
-            windows[name].append(1000.0 * (time.perf_counter() - start) / n_updates)
+            for _ in range(n_updates // per_call):
+                model.train(gradient_steps=per_call, batch_size=batch_size)
+            windows[name].append(1000.0 * (time.perf_counter() - start) / (n_updates // per_call * per_call))
     return {name: float(np.median(times)) for name, times in windows.items()}
+
+
+@th.no_grad()
+def pure_update_ms(model: IQN, batch_size: int, n_updates: int, n_windows: int) -> float:
+    """
+    Median milliseconds of one compiled update (``ExplicitBackward.update``) on one fixed, pre-built batch, called
+    back to back, over ``n_windows`` windows: the reference's "pure update on pre-built tensors" measurement.
+    """
+    passes = model._explicit_passes()
+    assert passes is not None
+    adam = model._compiled_update_state(passes)
+    assert adam is not None, "needs compile_update=True"
+    settings = UpdateSettings(model.huber_kappa, model.n_tau_target, model.target_mode, model.max_grad_norm)
+    data = model.replay_buffer.sample(batch_size)  # type: ignore[union-attr]
+    target_taus, taus = model._step_fractions(1, batch_size)
+    args = (data.observations, data.actions, taus, passes[1], data.next_observations, target_taus, data.rewards, data.dones)
+
+    def update() -> None:
+        passes[0].update(*args, model.gamma, settings, adam)
+
+    return float(np.median([_time_ms(update, n_updates) for _ in range(n_windows)]))
 
 
 def multi_robot_models(seed: int) -> dict[str, OffPolicyAlgorithm]:
@@ -242,6 +278,13 @@ def main() -> None:
     for batch_size in args.batch_sizes:  # the models interleaved, so that machine noise hits them alike
         for name, ms in grad_step_ms(models, batch_size, args.updates, args.windows).items():
             result["grad_step_ms"].setdefault(name, {})[str(batch_size)] = round(ms, 3)
+    one_per_call = {name: models[name] for name in ("IQN", "IQN_compiled", "QRDQN")}
+    result["grad_step_one_per_call_ms"] = {
+        name: {"32": round(ms, 3)} for name, ms in grad_step_ms(one_per_call, 32, args.updates, args.windows, 1).items()
+    }
+    compiled = models["IQN_compiled"]
+    assert isinstance(compiled, IQN)
+    result["pure_update_ms"] = {"IQN_compiled": {"32": round(pure_update_ms(compiled, 32, args.updates, args.windows), 3)}}
     iqn = models["IQN"]
     assert isinstance(iqn, IQN)
     result["gemm_floor_ms"] = {str(b): round(gemm_floor_ms(iqn.quantile_net, b, N_QUANTILES), 3) for b in args.batch_sizes}
@@ -309,6 +352,12 @@ def main() -> None:
         )
         result["ratios"]["grad_step_b32_autograd_vs_iqn_compiled"] = round(
             result["grad_step_ms"]["IQN_autograd"]["32"] / compiled_b32, 3
+        )
+        result["ratios"]["grad_step_b32_one_per_call_reference_documented_vs_iqn_compiled"] = round(
+            REFERENCE_GRAD_STEP_MS_B32 / result["grad_step_one_per_call_ms"]["IQN_compiled"]["32"], 3
+        )
+        result["ratios"]["pure_update_b32_reference_documented_vs_iqn_compiled"] = round(
+            REFERENCE_PURE_UPDATE_MS_B32 / result["pure_update_ms"]["IQN_compiled"]["32"], 3
         )
     result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     print(json.dumps(result, indent=2))
