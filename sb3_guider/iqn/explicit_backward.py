@@ -605,7 +605,7 @@ class ExplicitBackward:
         target_weights = target.weights()
 
         def per_step(tensor: th.Tensor) -> tuple[th.Tensor, ...]:
-            return (tensor,) if n_steps == 1 else tensor.split(batch_size)  # (one step, the usual round: no views)
+            return (tensor,) if n_steps == 1 else tensor.split(batch_size)  # (a round of one step takes no views)
 
         per_step_discounts = per_step(discounts) if isinstance(discounts, th.Tensor) else (discounts,) * n_steps
         steps = zip(
