@@ -61,7 +61,6 @@ from torch import nn  # noqa: E402
 from guider_envs import ScenarioConfig, paper_curriculum  # noqa: E402
 from sb3_guider import MultiRobotReplayBuffer, MultiRobotVecEnv  # noqa: E402
 from sb3_guider.iqn import IQN  # noqa: E402
-from sb3_guider.iqn.explicit_backward import UpdateSettings  # noqa: E402
 from sb3_guider.iqn.policies import ImplicitQuantileNetwork, MultiRobotExtractor  # noqa: E402
 
 N_QUANTILES = 8
@@ -103,7 +102,7 @@ def pure_update_ms(model: IQN, batch_size: int, n_updates: int, n_windows: int) 
     assert passes is not None
     adam = model._compiled_update_state(passes)
     assert adam is not None, "needs compile_update=True"
-    settings = UpdateSettings(model.huber_kappa, model.n_tau_target, model.target_mode, model.max_grad_norm)
+    settings = model._update_settings()
     data = model.replay_buffer.sample(batch_size)  # type: ignore[union-attr]
     target_taus, taus = model._step_fractions(1, batch_size)
     args = (data.observations, data.actions, taus, passes[1], data.next_observations, target_taus, data.rewards, data.dones)

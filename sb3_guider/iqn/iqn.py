@@ -367,11 +367,30 @@ class IQN(OffPolicyAlgorithm):
 
     def _target_taus(self, batch_size: int) -> th.Tensor:
         """Fresh target fractions: ``n_tau_target`` for the values, then (``"greedy"``) ``n_tau_act`` that pick ``a*``."""
-        target_taus = th.rand(batch_size, self.n_tau_target, device=self.device)  # (batch_size, n_tau_target)
-        if self.target_mode == "greedy":  # one pass of the target network for both
-            greedy_taus = th.rand(batch_size, self.n_tau_act, device=self.device)  # (batch_size, n_tau_act)
-            return th.cat([target_taus, greedy_taus], dim=1)
-        return target_taus
+        return self._joined_target(self._fraction_blocks(1, batch_size, self._target_widths()))
+
+    def _target_widths(self) -> list[int]:
+        return [self.n_tau_target, *([self.n_tau_act] if self.target_mode == "greedy" else [])]
+
+    @staticmethod
+    def _joined_target(blocks: list[th.Tensor]) -> th.Tensor:
+        """The target fractions of each sample side by side: the values' ones, then the greedy ones (one pass of the
+        target network for both)."""
+        return blocks[0] if len(blocks) == 1 else th.cat(blocks, dim=1)
+
+    def _fraction_blocks(self, n_steps: int, batch_size: int, widths: list[int]) -> list[th.Tensor]:
+        """
+        Fresh fractions for ``n_steps`` steps, ``widths[k]`` per sample in block ``k``, drawn in one call that fills
+        them in the order of one step at a time, block after block (on the CPU generator, the same numbers as one
+        ``th.rand(batch_size, width)`` per block and step): ``(n_steps * batch_size, widths[k])`` each, views for one
+        step, copies for more.
+        """
+        draws = th.rand(n_steps, batch_size * sum(widths), device=self.device)  # each row: one step's draws
+        blocks = draws.split([batch_size * width for width in widths], dim=1)
+        return [block.reshape(n_steps * batch_size, width) for block, width in zip(blocks, widths, strict=True)]
+
+    def _update_settings(self) -> UpdateSettings:
+        return UpdateSettings(self.huber_kappa, self.n_tau_target, self.target_mode, self.max_grad_norm)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         if self._delegate_train(gradient_steps, batch_size):
@@ -383,7 +402,7 @@ class IQN(OffPolicyAlgorithm):
 
         passes = self._explicit_passes(check_layers=True)
         adam = self._compiled_update_state(passes)
-        settings = UpdateSettings(self.huber_kappa, self.n_tau_target, self.target_mode, self.max_grad_norm)
+        settings = self._update_settings()
         if passes is not None and adam is not None:  # each step in one compiled pass
             losses = self._compiled_steps(passes, adam, settings, gradient_steps, batch_size)
         else:
@@ -427,18 +446,12 @@ class IQN(OffPolicyAlgorithm):
 
     def _step_fractions(self, n_steps: int, batch_size: int) -> tuple[th.Tensor, th.Tensor]:
         """
-        The target fractions (:meth:`_target_taus`) and then the online fractions of each of ``n_steps`` steps, drawn
-        in one call that fills them in the order of one step at a time (on the CPU generator, the same numbers):
-        ``(n_steps * batch_size, n_target)`` and ``(n_steps * batch_size, n_tau_train)``.
+        The target fractions (:meth:`_target_taus`) and then the online fractions of each of ``n_steps`` steps, in one
+        draw (:meth:`_fraction_blocks`): ``(n_steps * batch_size, n_target)`` and ``(n_steps * batch_size,
+        n_tau_train)``.
         """
-        widths = [self.n_tau_target, *([self.n_tau_act] if self.target_mode == "greedy" else []), self.n_tau_train]
-        draws = th.rand(n_steps, batch_size * sum(widths), device=self.device)  # each row: one step's draws
-        blocks = draws.split([batch_size * width for width in widths], dim=1)
-        # (n_steps * batch_size, width) each: views for one step, copies for more
-        fractions = [block.reshape(n_steps * batch_size, width) for block, width in zip(blocks, widths, strict=True)]
-        # Per sample, the values' fractions then the greedy ones
-        target_taus = fractions[0] if len(fractions) == 2 else th.cat(fractions[:-1], dim=1)
-        return target_taus, fractions[-1]
+        *target, online = self._fraction_blocks(n_steps, batch_size, [*self._target_widths(), self.n_tau_train])
+        return self._joined_target(target), online
 
     def _step(self, passes: tuple[ExplicitBackward, ExplicitBackward] | None, batch_size: int) -> float:
         """One gradient step in parts (the explicit passes or autograd, then ``optimizer.step()``); returns the loss."""
