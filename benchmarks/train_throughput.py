@@ -12,13 +12,16 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
   can do a step faster. ``IQN_autograd`` is the same IQN with ``explicit_backward=False`` (the update through
   autograd instead of :mod:`sb3_guider.iqn.explicit_backward`), ``IQN_compiled`` with ``compile_update=True``
   (the whole gradient step through ``torch.compile``; compiled before the timing). The reference (Lin et al.'s
-  ``Agent.train()``) is *documented*: 4.40 ms at batch 32 on one thread of this machine
-  (``shared/docs/reference_lin_stack.md`` §8c), not measured by this script. ``train()`` with ``compile_update``
+  ``Agent.train()``) is *documented* at 4.40 ms at batch 32 on one thread of this machine
+  (``shared/docs/reference_lin_stack.md`` §8c), measured on another hour; ``reference_replica`` is that update
+  rebuilt from its description (``benchmarks/reference_update.py``: the same network and loss as IQN's, tested,
+  with the reference's deque replay, list-to-tensor conversion, autograd and ``th.optim.Adam``), timed in the
+  same windows as the others, one ``Agent.train()`` call per step. ``train()`` with ``compile_update``
   draws the batches of a round at once (``IQN._compiled_steps``), which one step per call cannot:
   ``grad_step_one_per_call_ms`` times ``train(gradient_steps=1)`` calls at batch 32 (what a run with one update per
   round sees, and what one ``Agent.train()`` call of the reference is), and ``pure_update_ms`` the compiled update
   alone on one pre-built batch, called back to back (the reference's documented "pure update on pre-built
-  tensors": 3.85 ms).
+  tensors": 3.85 ms; the replica's own, timed right after ours).
 - ``decision_ms``: one deterministic ``predict`` (K = 32 fractions) for a batch of 1 and of 12 robots; the
   reference's documented 0.31 ms (1 robot) and 0.84 ms (12 robots in one forward).
 - ``maritime_learn``: transitions (slot steps) per second of ``learn()`` on the Maritime curriculum's first stage
@@ -34,7 +37,8 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
   N = N' = 32, K = 32, the latter also with the learner process). Tianshou 2.0.1's IQN (K = 32, N = N' = 8, Net[64])
   is documented at 546 env steps/s here (``shared/docs/peers.md`` §C.3), not measured by this script.
 
-Ratios (``ratios``) are against the baseline measured in the same run, except those marked ``documented``.
+Ratios (``ratios``) are against the baseline measured in the same run, except those marked ``documented``;
+``reference_replica_vs_documented`` says how far the replica's times are from the reference's documented ones.
 
 Usage: ``python benchmarks/train_throughput.py [--updates 200] [--windows 5] [--threads 1] [--quick]``
 """
@@ -54,6 +58,8 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
+from reference_update import ReferenceTrainer, maritime_agent  # noqa: E402
+from reference_update import pure_update_ms as reference_pure_update_ms  # noqa: E402
 from sb3_contrib import QRDQN  # noqa: E402
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm  # noqa: E402
 from torch import nn  # noqa: E402
@@ -72,7 +78,11 @@ TIANSHOU_IQN_CARTPOLE_STEPS_PER_S = 546
 
 
 def grad_step_ms(
-    models: dict[str, OffPolicyAlgorithm], batch_size: int, n_updates: int, n_windows: int, steps_per_call: int | None = None
+    models: dict[str, OffPolicyAlgorithm | ReferenceTrainer],
+    batch_size: int,
+    n_updates: int,
+    n_windows: int,
+    steps_per_call: int | None = None,
 ) -> dict[str, float]:
     """
     Median milliseconds per gradient step of every model over ``n_windows`` windows of ``n_updates`` steps,
@@ -113,7 +123,7 @@ def pure_update_ms(model: IQN, batch_size: int, n_updates: int, n_windows: int) 
     return float(np.median([_time_ms(update, n_updates) for _ in range(n_windows)]))
 
 
-def multi_robot_models(seed: int) -> dict[str, OffPolicyAlgorithm]:
+def multi_robot_models(seed: int) -> dict[str, OffPolicyAlgorithm | ReferenceTrainer]:
     common: dict[str, Any] = dict(
         replay_buffer_class=MultiRobotReplayBuffer, learning_starts=10**9, buffer_size=100_000, seed=seed, device="cpu"
     )
@@ -125,7 +135,8 @@ def multi_robot_models(seed: int) -> dict[str, OffPolicyAlgorithm]:
     qrdqn_kwargs = dict(features_extractor_class=MultiRobotExtractor, net_arch=[156, 156], n_quantiles=N_QUANTILES)
     qrdqn = QRDQN("MlpPolicy", venv, policy_kwargs=qrdqn_kwargs, max_grad_norm=0.5, **common)
     compiled = IQN("MultiRobotPolicy", venv, n_tau_train=N_QUANTILES, n_tau_target=N_QUANTILES, compile_update=True, **common)
-    return {"IQN": iqn, "IQN_autograd": autograd, "IQN_compiled": compiled, "QRDQN": qrdqn}
+    replica = ReferenceTrainer(maritime_agent(seed=seed))  # 5,000 real transitions, as in the documented timing
+    return {"IQN": iqn, "IQN_autograd": autograd, "IQN_compiled": compiled, "QRDQN": qrdqn, "reference_replica": replica}
 
 
 def _time_ms(fn: Any, repeats: int) -> float:
@@ -273,17 +284,22 @@ def main() -> None:
     }
     models = multi_robot_models(args.seed)
     for model in models.values():
-        model.learn(3000)  # random-action transitions into the buffer (learning_starts is never reached)
+        if isinstance(model, OffPolicyAlgorithm):
+            model.learn(3000)  # random-action transitions into the buffer (learning_starts is never reached)
     for batch_size in args.batch_sizes:  # the models interleaved, so that machine noise hits them alike
         for name, ms in grad_step_ms(models, batch_size, args.updates, args.windows).items():
             result["grad_step_ms"].setdefault(name, {})[str(batch_size)] = round(ms, 3)
-    one_per_call = {name: models[name] for name in ("IQN", "IQN_compiled", "QRDQN")}
+    one_per_call = {name: models[name] for name in ("IQN", "IQN_compiled", "QRDQN", "reference_replica")}
     result["grad_step_one_per_call_ms"] = {
         name: {"32": round(ms, 3)} for name, ms in grad_step_ms(one_per_call, 32, args.updates, args.windows, 1).items()
     }
-    compiled = models["IQN_compiled"]
+    compiled, replica = models["IQN_compiled"], models["reference_replica"]
     assert isinstance(compiled, IQN)
-    result["pure_update_ms"] = {"IQN_compiled": {"32": round(pure_update_ms(compiled, 32, args.updates, args.windows), 3)}}
+    assert isinstance(replica, ReferenceTrainer)
+    result["pure_update_ms"] = {
+        "IQN_compiled": {"32": round(pure_update_ms(compiled, 32, args.updates, args.windows), 3)},
+        "reference_replica": {"32": round(reference_pure_update_ms(replica.agent, 32, args.updates, args.windows), 3)},
+    }
     iqn = models["IQN"]
     assert isinstance(iqn, IQN)
     result["gemm_floor_ms"] = {str(b): round(gemm_floor_ms(iqn.quantile_net, b, N_QUANTILES), 3) for b in args.batch_sizes}
@@ -358,6 +374,21 @@ def main() -> None:
         result["ratios"]["pure_update_b32_reference_documented_vs_iqn_compiled"] = round(
             REFERENCE_PURE_UPDATE_MS_B32 / result["pure_update_ms"]["IQN_compiled"]["32"], 3
         )
+        replica_b32 = result["grad_step_ms"]["reference_replica"]["32"]
+        replica_pure_b32 = result["pure_update_ms"]["reference_replica"]["32"]
+        result["ratios"]["grad_step_b32_reference_replica_vs_iqn_compiled"] = round(replica_b32 / compiled_b32, 3)
+        result["ratios"]["grad_step_b32_one_per_call_reference_replica_vs_iqn_compiled"] = round(
+            result["grad_step_one_per_call_ms"]["reference_replica"]["32"]
+            / result["grad_step_one_per_call_ms"]["IQN_compiled"]["32"],
+            3,
+        )
+        result["ratios"]["pure_update_b32_reference_replica_vs_iqn_compiled"] = round(
+            replica_pure_b32 / result["pure_update_ms"]["IQN_compiled"]["32"], 3
+        )
+        result["ratios"]["reference_replica_vs_documented"] = {
+            "grad_step_b32": round(replica_b32 / REFERENCE_GRAD_STEP_MS_B32, 3),
+            "pure_update_b32": round(replica_pure_b32 / REFERENCE_PURE_UPDATE_MS_B32, 3),
+        }
     result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     print(json.dumps(result, indent=2))
 
