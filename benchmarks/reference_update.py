@@ -14,8 +14,9 @@ say the reference's ``Agent.train()`` does, so that a ratio against it is a rati
   sampled with ``random.sample`` and turned into tensors with ``th.tensor`` of the lists;
 - the update of §3.3: the target network's forward (with autograd on, detached after), the maximum over actions for
   every target fraction, ``r + γ (1 − done) max``, the online forward, the quantile Huber loss
-  ``Σ_i mean_j |τ_i − 1{δ_ij < 0}| H_1(δ_ij)`` averaged over the batch, backward, gradient-norm clipping at 0.5 and
-  ``th.optim.Adam`` (lr 1e-4).
+  ``Σ_i mean_j |τ_i − 1{δ_ij < 0}| H_κ(δ_ij) / κ`` (κ = 1) averaged over the batch, backward, gradient-norm
+  clipping at 0.5 and ``th.optim.Adam`` (lr 1e-4). Every operation of the formulas is done as written (the fractions
+  are multiplied by α = 1, the loss divided by κ = 1), as a plain implementation of them does.
 
 It is a stand-in for the timing, written from the description, not the reference code: ``python
 benchmarks/reference_update.py`` prints its times next to the documented ones (calibration), and
@@ -51,6 +52,7 @@ N_COS = 64
 ENCODERS = ((4, 32), (15, 120), (20, 160))  # (observation part, features): self, static, dynamic
 HIDDEN = 156
 N_ACTIONS = 9
+KAPPA = 1.0  # the Huber threshold
 
 Batch = tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]
 
@@ -69,11 +71,11 @@ class ReferenceNetwork(nn.Module):
         self.hidden_2 = nn.Linear(HIDDEN, HIDDEN)
         self.output = nn.Linear(HIDDEN, N_ACTIONS)
 
-    def forward(self, x: th.Tensor, n_tau: int = N_TAU) -> tuple[th.Tensor, th.Tensor]:
+    def forward(self, x: th.Tensor, n_tau: int = N_TAU, alpha: float = 1.0) -> tuple[th.Tensor, th.Tensor]:
         batch_size = x.shape[0]
         parts = x.split(self.part_sizes, dim=1)
         features = th.cat([encoder(part) for encoder, part in zip(self.encoders, parts, strict=True)], dim=1)
-        taus = th.rand(batch_size, n_tau).unsqueeze(-1)  # (B, n_tau, 1)
+        taus = th.rand(batch_size, n_tau).unsqueeze(-1) * alpha  # (B, n_tau, 1): §3.2's τ' = α·τ, also at α = 1
         cos = th.cos(taus * self.pis).view(batch_size * n_tau, N_COS)
         tau_features = th.relu(self.cos_embedding(cos)).view(batch_size, n_tau, self.embedding_dim)
         hidden = (features.unsqueeze(1) * tau_features).view(batch_size * n_tau, self.embedding_dim)
@@ -81,9 +83,8 @@ class ReferenceNetwork(nn.Module):
         return self.output(hidden).view(batch_size, n_tau, N_ACTIONS), taus
 
 
-def _huber(td_errors: th.Tensor, kappa: float = 1.0) -> th.Tensor:
-    absolute = td_errors.abs()
-    return th.where(absolute <= kappa, 0.5 * td_errors.pow(2), kappa * (absolute - 0.5 * kappa))
+def _huber(td_errors: th.Tensor, kappa: float) -> th.Tensor:
+    return th.where(td_errors.abs() <= kappa, 0.5 * td_errors.pow(2), kappa * (td_errors.abs() - 0.5 * kappa))
 
 
 def _as_reference_state(observation: np.ndarray) -> list[Any]:
@@ -154,7 +155,7 @@ class ReferenceAgent:
         quantiles, taus = self.local(states)  # (B, N, 9), (B, N, 1)
         current = quantiles.gather(2, actions.unsqueeze(-1).expand(batch_size, N_TAU, 1))  # (B, N, 1)
         td_errors = targets - current  # (B, N, N')
-        quantile_loss = (taus - (td_errors.detach() < 0).float()).abs() * _huber(td_errors)
+        quantile_loss = (taus - (td_errors.detach() < 0).float()).abs() * _huber(td_errors, KAPPA) / KAPPA
         return quantile_loss.sum(dim=1).mean(dim=1).mean()
 
     def update(

@@ -28,9 +28,11 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
   (21 slots = 7 worlds x 3 robots, the reference replay ratio: one batch-32 update per VecEnv step of 21
   transitions), IQN vs QR-DQN on the same env and settings, after the warm-up.
 - ``IQN_learner_process``: the same IQN with ``learner_process=True`` (updates in a second process, overlapped with
-  acting: two cores), at its steady rate; ``learner_process_start_up_s`` is what each ``learn()`` call spends
-  starting that process (see :func:`learn_rate`); ``IQN_learner_process_compiled`` adds ``compile_update=True``
-  (its start-up includes the learner's compiling, ``learner_process_compiled_start_up_s``).
+  acting: two cores); ``learner_process_start_up_s`` is what each ``learn()`` call spends starting that process
+  and bringing its state back (see :func:`learn_rate`); ``IQN_learner_process_compiled`` adds
+  ``compile_update=True`` (its start-up includes the learner's compiling, ``learner_process_compiled_start_up_s``).
+  Every rate is a steady one: over the second half of one ``learn()`` call's steps (``maritime_learn_runs`` and
+  ``cartpole_learn_runs`` list the repeats, of which the median is reported).
 - ``cartpole_learn``: env steps per second of ``learn()`` on CartPole-v1 (train_freq 4, batch 32), in two pairings:
   ``small`` (IQN torso [64] + head [64], N = N' = 8, K = 32 vs QR-DQN [64, 64] with 8 quantiles) and ``wide`` (the
   issue's baseline, QR-DQN [256, 256] with 32 quantiles, vs IQN [256] + [256] with N = N' = 8 and with
@@ -61,6 +63,7 @@ import torch as th  # noqa: E402
 from reference_update import ReferenceTrainer, maritime_agent  # noqa: E402
 from reference_update import pure_update_ms as reference_pure_update_ms  # noqa: E402
 from sb3_contrib import QRDQN  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm  # noqa: E402
 from torch import nn  # noqa: E402
 
@@ -185,26 +188,32 @@ def decision_ms(model: IQN, n_robots: int, repeats: int) -> float:
     return _time_ms(lambda: model.predict(observations, deterministic=True), repeats)
 
 
-def _timed_learn(model: OffPolicyAlgorithm, timesteps: int) -> float:
-    start = time.perf_counter()
-    model.learn(timesteps, reset_num_timesteps=False)
-    return time.perf_counter() - start
+class StepClock(BaseCallback):
+    """The time of every VecEnv step of a ``learn()`` call, with the timesteps done by then."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.marks: list[tuple[int, float]] = []
+
+    def _on_step(self) -> bool:
+        self.marks.append((self.num_timesteps, time.perf_counter()))
+        return True
 
 
 def learn_rate(model: OffPolicyAlgorithm, timesteps: int) -> tuple[float, float]:
     """
-    Timesteps per second of ``learn()`` on a model past its warm-up, and the seconds each call spends starting up.
-
-    Without a learner process: one call of ``timesteps`` (no start-up). With one, every ``learn()`` call starts a
-    learner process (a spawned interpreter that imports torch): the rate is the marginal one between a call of
-    ``timesteps / 4`` and one of ``timesteps``, and the start-up what the short call took beyond that rate.
+    Timesteps per second of one ``learn()`` call on a model past its warm-up, over the second half of the call's
+    VecEnv steps, and the seconds the call spent beyond its steps at that rate (with a learner process: starting it,
+    the learner's compiling with ``compile_update``, bringing its state back at the end; every ``learn()`` call
+    starts a new one, on its first update).
     """
-    if not getattr(model, "learner_process", False):
-        return timesteps / _timed_learn(model, timesteps), 0.0
-    short = timesteps // 4
-    short_s = _timed_learn(model, short)
-    rate = (timesteps - short) / (_timed_learn(model, timesteps) - short_s)
-    return rate, short_s - short / rate
+    clock = StepClock()
+    start = time.perf_counter()
+    model.learn(timesteps, reset_num_timesteps=False, callback=clock)
+    total_s = time.perf_counter() - start
+    (middle_steps, middle_s), (last_steps, last_s) = clock.marks[len(clock.marks) // 2], clock.marks[-1]
+    rate = (last_steps - middle_steps) / (last_s - middle_s)
+    return rate, total_s - timesteps / rate
 
 
 def maritime_learn_steps_per_s(algo: str, vec_env_steps: int, seed: int) -> tuple[float, float]:
@@ -263,8 +272,8 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=200, help="gradient steps per timed window")
     parser.add_argument("--windows", type=int, default=5, help="timed windows per batch size (the median is reported)")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[32, 64, 256])
-    parser.add_argument("--learn-steps", type=int, default=6000, help="CartPole learn() steps per algorithm")
-    parser.add_argument("--maritime-steps", type=int, default=1500, help="timed Maritime VecEnv steps per algorithm")
+    parser.add_argument("--learn-steps", type=int, default=8000, help="CartPole steps per learn() call")
+    parser.add_argument("--maritime-steps", type=int, default=3000, help="Maritime VecEnv steps per learn() call")
     parser.add_argument("--repeats", type=int, default=3, help="learn() repetitions (the median is reported)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
@@ -325,11 +334,15 @@ def main() -> None:
                 rate, _ = learn_steps_per_s(make, args.learn_steps)
                 cartpole.setdefault(pairing, {}).setdefault(name, []).append(rate)
     result["maritime_learn_steps_per_s"] = {name: round(float(np.median(v)), 1) for name, v in maritime_runs.items()}
+    result["maritime_learn_runs"] = {name: [round(rate, 1) for rate in v] for name, v in maritime_runs.items()}
     result["learner_process_start_up_s"] = round(float(np.median(start_up_s)), 2)
     result["learner_process_compiled_start_up_s"] = round(float(np.median(compiled_start_up_s)), 2)
     maritime = result["maritime_learn_steps_per_s"]
     result["cartpole_learn_steps_per_s"] = {
         pairing: {name: round(float(np.median(v)), 1) for name, v in runs.items()} for pairing, runs in cartpole.items()
+    }
+    result["cartpole_learn_runs"] = {
+        pairing: {name: [round(rate, 1) for rate in v] for name, v in runs.items()} for pairing, runs in cartpole.items()
     }
     cp = result["cartpole_learn_steps_per_s"]
     result["ratios"] = {
