@@ -330,6 +330,8 @@ def _learner_main(
         slots = th.frombuffer(shared.buf, dtype=th.float32, count=2 * n_parameters).view(2, n_parameters)
         flat = _FlatParameters(model) if _FlatParameters.applies(model) else None
         on_cpu = all(p.device.type == "cpu" for p in parameters)
+        # Flat views of the parameters, made once: every update writes the parameters in place (~40 us a round)
+        parts = [p.detach().reshape(-1) for p in parameters]
         connection.send(("ready",))
         while True:
             kind, request = connection.recv()
@@ -352,7 +354,6 @@ def _learner_main(
                 if flat:
                     slots[request["slot"]].copy_(flat.flat)
                 else:
-                    parts = [p.detach().reshape(-1) for p in parameters]
                     if on_cpu:
                         th.cat(parts, out=slots[request["slot"]])
                     else:  # (a copy, not cat(out=...): the slots are in host memory)

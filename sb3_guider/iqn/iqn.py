@@ -412,7 +412,7 @@ class IQN(OffPolicyAlgorithm):
         self._n_updates += gradient_steps
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        loss = np.mean(losses)
+        loss = sum(losses) / len(losses) if losses else float("nan")  # (np.mean of a short list: ~30 us in a round)
         self.logger.record("train/loss", loss)
         self.logger.record("train/quantile_loss", loss)
 
