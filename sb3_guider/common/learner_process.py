@@ -330,8 +330,8 @@ def _learner_main(
         slots = th.frombuffer(shared.buf, dtype=th.float32, count=2 * n_parameters).view(2, n_parameters)
         flat = _FlatParameters(model) if _FlatParameters.applies(model) else None
         on_cpu = all(p.device.type == "cpu" for p in parameters)
-        # Flat views of the parameters, made once: every update writes the parameters in place (~40 us a round)
-        parts = [p.detach().reshape(-1) for p in parameters]
+        # Flat views of contiguous parameters, made once (every update writes the parameters in place; ~40 us a round)
+        views = [p.detach().view(-1) for p in parameters] if all(p.is_contiguous() for p in parameters) else None
         connection.send(("ready",))
         while True:
             kind, request = connection.recv()
@@ -354,6 +354,7 @@ def _learner_main(
                 if flat:
                     slots[request["slot"]].copy_(flat.flat)
                 else:
+                    parts = views if views is not None else [p.detach().reshape(-1) for p in parameters]
                     if on_cpu:
                         th.cat(parts, out=slots[request["slot"]])
                     else:  # (a copy, not cat(out=...): the slots are in host memory)
