@@ -38,6 +38,7 @@ import math  # noqa: E402
 import random  # noqa: E402
 import time  # noqa: E402
 from collections import deque  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -185,31 +186,28 @@ class ReferenceTrainer:
             self.agent.train(batch_size)
 
 
-def pure_update_ms(agent: ReferenceAgent, batch_size: int, n_updates: int, n_windows: int) -> float:
-    """Median milliseconds of :meth:`ReferenceAgent.update` on one pre-built batch over ``n_windows`` windows."""
-    batch = agent.sample(batch_size)
+def _median_window_ms(step: Callable[[], object], n_updates: int, n_windows: int) -> float:
+    """Median milliseconds of ``step()`` over ``n_windows`` windows of ``n_updates`` calls, after 10 warm-up calls."""
     for _ in range(10):
-        agent.update(*batch)
+        step()
     windows = []
     for _ in range(n_windows):
         start = time.perf_counter()
         for _ in range(n_updates):
-            agent.update(*batch)
+            step()
         windows.append(1000.0 * (time.perf_counter() - start) / n_updates)
     return float(np.median(windows))
+
+
+def pure_update_ms(agent: ReferenceAgent, batch_size: int, n_updates: int, n_windows: int) -> float:
+    """Median milliseconds of :meth:`ReferenceAgent.update` on one pre-built batch over ``n_windows`` windows."""
+    batch = agent.sample(batch_size)
+    return _median_window_ms(lambda: agent.update(*batch), n_updates, n_windows)
 
 
 def train_call_ms(agent: ReferenceAgent, batch_size: int, n_updates: int, n_windows: int) -> float:
     """Median milliseconds of one :meth:`ReferenceAgent.train` call over ``n_windows`` windows."""
-    for _ in range(10):
-        agent.train(batch_size)
-    windows = []
-    for _ in range(n_windows):
-        start = time.perf_counter()
-        for _ in range(n_updates):
-            agent.train(batch_size)
-        windows.append(1000.0 * (time.perf_counter() - start) / n_updates)
-    return float(np.median(windows))
+    return _median_window_ms(lambda: agent.train(batch_size), n_updates, n_windows)
 
 
 def maritime_agent(n_transitions: int = 5000, seed: int = 0) -> ReferenceAgent:
