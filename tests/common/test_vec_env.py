@@ -151,3 +151,61 @@ def test_stock_qrdqn_trains_on_the_vec_env_and_stores_only_real_transitions():
     eval_venv = MultiRobotVecEnv(scenario=venv.world.scenario_config, n_worlds=2, max_steps=60, seed=1)
     rewards, lengths = evaluate_policy(model, eval_venv, n_eval_episodes=6, return_episode_rewards=True)
     assert len(rewards) == 6 and all(1 <= n <= 60 for n in lengths)
+
+
+class CountingKeepPolicy:
+    """A ``predict`` that keeps course and gives up after ``limit`` calls, so a hanging evaluation fails instead."""
+
+    def __init__(self, limit: int = 3000) -> None:
+        self.calls = 0
+        self.limit = limit
+
+    def predict(self, observations, state=None, episode_start=None, deterministic=True):
+        self.calls += 1
+        if self.calls > self.limit:
+            raise RuntimeError(f"evaluate_policy still running after {self.limit} steps")
+        return np.full(len(observations), KEEP), state
+
+
+def test_evaluate_policy_refuses_a_pool_with_padding_instead_of_hanging():
+    policy = CountingKeepPolicy()
+    padded = MultiRobotVecEnv("maritime", n_slots=10, seed=1, scenario=ScenarioConfig(n_robots=3), max_steps=40)
+    with pytest.raises(ValueError, match=r"padding slot never ends an episode.*GuiderEvalCallback"):
+        evaluate_policy(policy, padded, n_eval_episodes=10)
+    assert policy.calls == 0
+    # Whole worlds still evaluate; outside evaluate_policy the padded pool resets and steps as before.
+    whole = MultiRobotVecEnv("maritime", n_slots=9, seed=1, scenario=ScenarioConfig(n_robots=3), max_steps=40)
+    rewards, _ = evaluate_policy(policy, whole, n_eval_episodes=9, return_episode_rewards=True)
+    assert len(rewards) == 9
+    assert padded.reset().shape == (10, 39) and padded.padding_stages() == [0] and whole.padding_stages() == []
+
+
+@pytest.mark.filterwarnings("ignore:Training and eval env are not of the same type")
+def test_eval_callback_on_the_curriculum_pool_refuses_instead_of_hanging():
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class StepLimit(VecEnvWrapper):
+        def __init__(self, venv, limit=3000):
+            super().__init__(venv)
+            self.steps, self.limit = 0, limit
+
+        def reset(self):
+            return self.venv.reset()
+
+        def step_wait(self):
+            self.steps += 1
+            if self.steps > self.limit:
+                raise RuntimeError("the evaluation is still running")
+            return self.venv.step_wait()
+
+    # README's pool: 21 slots over the paper curriculum; stage 0 (3 robots) fills them, stage 1 (5 robots) pads one.
+    train = MultiRobotVecEnv("maritime", curriculum=paper_curriculum(), n_slots=21, seed=0)
+    assert MultiRobotVecEnv("maritime", curriculum=paper_curriculum(), n_slots=21).padding_stages() == [1]
+    evaluation = StepLimit(MultiRobotVecEnv("maritime", curriculum=paper_curriculum(), n_slots=21, seed=1))
+    evaluation.venv.joint_steps = 500_000  # in stage 1, where an unrefused evaluation would never end
+    assert evaluation.venv.padding_stages() == [1]
+    model = QRDQN("MlpPolicy", train, learning_starts=10_000, buffer_size=1000, seed=0)
+    with pytest.raises(ValueError, match=r"padding at curriculum stage\(s\) \[1\] \(\[5\] robots\)"):
+        model.learn(21 * 3, callback=EvalCallback(evaluation, eval_freq=1, n_eval_episodes=21, warn=False))
+    assert evaluation.steps == 0

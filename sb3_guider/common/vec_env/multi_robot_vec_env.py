@@ -19,7 +19,12 @@ stepping once; each VecEnv step adds the number of worlds). When a stage boundar
 way ends its episode with ``done=True`` and ``TimeLimit.truncated=True`` (its transitions stay valid), and the worlds
 are rebuilt for the new stage in the same step.
 
-``evaluate_policy`` waits for an episode on every slot, so evaluate on a pool without padding slots.
+``evaluate_policy`` waits for an episode on every slot and a padding slot never ends one (reporting made-up episodes
+would put them into the evaluation's mean and into SB3's ``rollout/ep_rew_mean``), so ``evaluate_policy`` (and so
+``EvalCallback``) on a pool that has padding slots now, or will have at a later curriculum stage, raises a
+``ValueError`` at its ``reset()`` instead of hanging: evaluate on whole worlds (``n_slots`` a multiple of every robot
+count, e.g. 21 for 3/5/7), or use :class:`sb3_guider.evaluation.GuiderEvalCallback` /
+:func:`sb3_guider.evaluation.evaluate`, which build their own padding-free evaluation worlds.
 
 SB3's ``num_timesteps`` counts slot steps (``n_slots`` per VecEnv step, padding and finished slots included);
 :attr:`MultiRobotVecEnv.joint_steps` counts joint world steps and drives the curriculum.
@@ -27,13 +32,16 @@ SB3's ``num_timesteps`` counts slot steps (``n_slots`` per VecEnv step, padding 
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Iterable, Sequence
+from types import FrameType
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
@@ -43,6 +51,19 @@ from guider_envs.navigation_env import NavigationEnv
 from guider_envs.world import N_ACTIONS, WorldConfigViews
 
 KEEP_ACTION = 4  # no acceleration, no turn: what padding and finished slots "do"
+_EVALUATE_POLICY_CODE = evaluate_policy.__code__
+_CALLER_FRAMES = 16  # how far up reset() looks for evaluate_policy (through VecEnv wrappers)
+
+
+def _called_from_evaluate_policy() -> bool:
+    frame: FrameType | None = sys._getframe(2)
+    for _ in range(_CALLER_FRAMES):
+        if frame is None:
+            return False
+        if frame.f_code is _EVALUATE_POLICY_CODE:
+            return True
+        frame = frame.f_back
+    return False
 
 
 class WorldHandle(WorldConfigViews):
@@ -173,7 +194,35 @@ class MultiRobotVecEnv(VecEnv):
 
     # ------------------------------------------------------------------ VecEnv API
 
+    def padding_stages(self) -> list[int]:
+        """Curriculum stages, from the current one on, whose worlds leave padding slots (``[0]`` for a padded pool
+        without curriculum, ``[]`` when every slot belongs to a world)."""
+        if self.curriculum is None:
+            return [0] if self.n_used_slots < self._n_slots else []
+        current = self.curriculum.stage_index(self.joint_steps)
+        return [
+            i for i, stage in enumerate(self.curriculum.stages) if i >= current and self._n_slots % stage.scenario.n_robots
+        ]
+
+    def _refuse_padded_evaluation(self) -> None:
+        stages = self.padding_stages()
+        if not stages or not _called_from_evaluate_policy():
+            return
+        if self.curriculum is None:
+            where = f"{self._n_slots} slots hold {self.n_worlds} worlds of {self.n_robots} robots"
+        else:
+            robots = [self.curriculum.stages[i].scenario.n_robots for i in stages]
+            where = f"{self._n_slots} slots leave padding at curriculum stage(s) {stages} ({robots} robots)"
+        raise ValueError(
+            f"evaluate_policy cannot evaluate this MultiRobotVecEnv: {where}, and a padding slot never ends an "
+            "episode, so evaluate_policy (and EvalCallback) would wait for it forever. Evaluate on whole worlds: "
+            "a pool without curriculum whose n_slots is a multiple of the robot count (e.g. MultiRobotVecEnv(world, "
+            "scenario, n_worlds=k)), or use sb3_guider.evaluation.GuiderEvalCallback / sb3_guider.evaluation.evaluate, "
+            "which build padding-free evaluation worlds."
+        )
+
     def reset(self) -> VecEnvObs:
+        self._refuse_padded_evaluation()
         seed = self._seeds[0] if self._seeds and self._seeds[0] is not None else None
         scenario = self.curriculum.scenario_at(self.joint_steps) if self.curriculum is not None else self.world.scenario_config
         if seed is not None or scenario != self.world.scenario_config:
