@@ -4,14 +4,15 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint type pytest pytest-all bench format clean
+.PHONY: demo test lint type pytest pytest-all wheel-smoke bench format clean
 
-$(STAMP): setup.cfg pyproject.toml
+$(STAMP): setup.cfg pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch first, pinned: an unpinned torch would pull a multi-GB CUDA build.
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
+	# The exact versions CI tests (setup.cfg has compatible ranges for users).
+	$(PY) -m pip install -q -c constraints.txt -e ".[dev]"
 	touch $(STAMP)
 
 # One scripted episode per world (seconds), then the whole GUIDER pipeline at the quick preset (minutes; resumable:
@@ -35,6 +36,10 @@ pytest: $(STAMP)
 
 pytest-all: $(STAMP)
 	$(PY) -m pytest -n 2 --durations=10
+
+# A user's install: the wheel in a fresh venv, `guider demo` and a dry-run reproduce from outside the checkout (~1 min).
+wheel-smoke: $(STAMP)
+	bash .ci/wheel_smoke.sh $(PY)
 
 bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py

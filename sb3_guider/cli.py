@@ -119,7 +119,10 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``guider`` command."""
+    from sb3_guider.version import __version__
+
     parser = argparse.ArgumentParser(prog="guider", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"guider (sb3-guider) {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="run and render one scripted episode")
     demo.add_argument("--world", choices=["maritime", "terrestrial"], default="maritime")
@@ -146,7 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
         help='a method spec as JSON, e.g. \'{"name": "iqn", "kwargs": {"checkpoint": "m.zip"}, "label": "IQN", "seed": 0}\'; '
         "repeat it, one per training seed with a common label, for mean ± SD",
     )
-    ev.add_argument("--protocol", required=True, help="protocol YAML, e.g. zoo_configs/eval/maritime.yml")
+    ev.add_argument(
+        "--protocol", required=True, help="a shipped protocol name (maritime, terrestrial, quick, ...) or a protocol YAML file"
+    )
     ev.add_argument("--workers", type=int, default=1)
     ev.add_argument("--out", default=None, help="output directory (default results/eval/<protocol>); reruns resume there")
     ev.add_argument("--trials", type=int, default=None, help="override the trials of every condition (first seeds)")

@@ -52,11 +52,13 @@ from pathlib import Path
 from typing import Any
 
 from sb3_guider.commands import StageLog, config_hash, file_digest
+from sb3_guider.common.resources import shipped, shipped_names
 
 STAGES = ("distill", "train", "evolve", "evaluate", "report")
 ALGORITHMS = ("iqn", "pgm_iqn", "ieqn")
 ENVS = ("maritime", "terrestrial")
-PRESET_DIR = Path(__file__).resolve().parents[2] / "zoo_configs" / "reproduce"
+#: The shipped presets (``quick``, ``laptop``, ``paper``), inside the package so that any install finds them.
+PRESET_DIR = shipped("reproduce")
 PRESET_SECTIONS: dict[str, set[str]] = {
     "distill": {"snapshots", "epochs", "behaviour", "seed"},
     "train": {"algos", "config", "timesteps", "stage_steps", "n_slots", "percentile", "checkpoint_every", "curve_every"},
@@ -130,7 +132,7 @@ def load_reproduce_preset(preset: str) -> tuple[dict[str, Any], Path]:
     if not path.suffix:
         path = PRESET_DIR / f"{preset}.yml"
         if not path.is_file():
-            names = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.yml"))) if PRESET_DIR.is_dir() else ""
+            names = ", ".join(shipped_names("reproduce"))
             raise ValueError(f"--preset: no preset named {preset!r} (shipped: {names or 'none found'}; or give a YAML path)")
     elif not path.is_file():
         raise ValueError(f"--preset: no preset file {str(path)!r}")

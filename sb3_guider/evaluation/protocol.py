@@ -44,6 +44,7 @@ from guider_envs import (
     resolve_world,
     reward_preset,
 )
+from sb3_guider.common.resources import resolve_config
 from sb3_guider.evaluation.seeds import reserved_overlap
 
 _TOP_KEYS = {"name", "world", "rewards", "description", "defaults", "conditions"}
@@ -268,13 +269,11 @@ def load_protocol(path: str | os.PathLike[str], trials: int | None = None) -> Pr
     """
     Read and validate a protocol file.
 
-    :param path: YAML file (e.g. ``zoo_configs/eval/maritime.yml``).
+    :param path: YAML file (e.g. ``zoo_configs/eval/maritime.yml``) or the name of a shipped one (``maritime``).
     :param trials: Optional override of every condition's trial count (uses the first seeds of each range).
     :raises ValueError: the file is invalid (the message names the file, the condition and the key).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"protocol file {path} not found (the shipped ones are in zoo_configs/eval/)")
+    path = resolve_config(os.fspath(path), "eval", "protocol file")
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as error:

@@ -19,11 +19,12 @@ from typing import Any
 
 import numpy as np
 
+from sb3_guider.common.resources import shipped
 from sb3_guider.evolution.operators import OperatorResult, Parent, load_seed_library
 from sb3_guider.evolution.restricted import FUNCTION_NAME
 
 #: The shipped prompt folders.
-PROMPT_ROOT = Path(__file__).resolve().parents[2] / "zoo_configs" / "evolution" / "prompts"
+PROMPT_ROOT = shipped("evolution", "prompts")
 _TEMPLATES = ("system", "seed", "crossover", "mutation")
 _BLOCK = re.compile(r"```[ \t]*(?:python|py)?[ \t]*\n(.*?)```", re.DOTALL | re.IGNORECASE)
 #: Ideas handed to seed prompts in turn, so seeds differ.

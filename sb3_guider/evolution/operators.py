@@ -17,10 +17,11 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from sb3_guider.common.resources import shipped
 from sb3_guider.evolution.restricted import ALLOWED_BUILTINS, FUNCTION_NAME
 
 #: The seed library shipped with the repository (one program per file).
-DEFAULT_SEED_DIR = Path(__file__).resolve().parents[2] / "zoo_configs" / "evolution" / "seeds"
+DEFAULT_SEED_DIR = shipped("evolution", "seeds")
 
 #: Instructions a semantic mutation is given (the LLM follows them; the program operator records them).
 DEFAULT_INSTRUCTIONS = (

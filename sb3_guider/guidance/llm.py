@@ -28,13 +28,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from guider_envs import MARITIME_PHYSICS, PhysicsConfig, decode_situation
+from sb3_guider.common.resources import shipped
 from sb3_guider.guidance.teacher import Label, LabelFailure, action_name
 
 if TYPE_CHECKING:
     from sb3_guider.guidance.snapshots import Snapshot
 
 #: The shipped prompt template (repository checkout layout).
-DEFAULT_PROMPT = Path(__file__).resolve().parents[2] / "zoo_configs" / "guidance" / "prompts" / "navigation_v1.txt"
+DEFAULT_PROMPT = shipped("guidance", "prompts", "navigation_v1.txt")
 FINAL_LINE = re.compile(r"FINAL ANSWER: action=([0-8]) confidence=((?:0|1)(?:\.\d+)?|\.\d+)")
 
 

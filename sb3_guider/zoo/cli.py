@@ -20,10 +20,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from sb3_guider.common.resources import shipped, shipped_names
+
 COMMANDS = ("train", "enjoy")
 USAGE = (
     "usage: python -m sb3_guider.zoo {train,enjoy} [rl-zoo3 arguments]\n"
-    "  e.g. python -m sb3_guider.zoo train --algo iqn --env guider/Maritime-v0 --conf-file zoo_configs/zoo/iqn.yml\n"
+    "  e.g. python -m sb3_guider.zoo train --algo iqn --env guider/Maritime-v0 --conf-file iqn\n"
+    "  (--conf-file: a shipped config name, iqn, pgm_iqn or ieqn, or a YAML file such as zoo_configs/zoo/iqn.yml)\n"
     "  'python -m sb3_guider.zoo train -h' lists rl-zoo3's arguments"
 )
 
@@ -85,6 +88,7 @@ def use_multi_robot_vec_env(env_id: str) -> bool:
 def _preparse(args: Sequence[str]) -> argparse.Namespace:
     """The few zoo arguments the wrapper needs before handing over (the zoo parses everything again)."""
     parser = argparse.ArgumentParser(prog="python -m sb3_guider.zoo", add_help=False, allow_abbrev=False)
+    parser.add_argument("--algo", default="ppo")
     parser.add_argument("--env", default="CartPole-v1")
     parser.add_argument("--gym-packages", nargs="+", default=[])
     parser.add_argument("-conf", "--conf-file", default=None)
@@ -104,8 +108,32 @@ def _check_args(command: str, options: argparse.Namespace) -> None:
     conf = options.conf_file
     if conf is not None and conf.endswith((".yml", ".yaml", ".py")) and not Path(conf).is_file():
         raise ZooConfigError(f"--conf-file {conf}: no such file")
+    if command == "train" and conf is None and options.algo in ("iqn", "ieqn"):
+        spec = importlib.util.find_spec("rl_zoo3")
+        zoo_dir = Path(spec.origin).parent if spec is not None and spec.origin else None
+        if zoo_dir is None or not (zoo_dir / "hyperparams" / f"{options.algo}.yml").is_file():
+            raise ZooConfigError(
+                f"--algo {options.algo} needs --conf-file (rl-zoo3 ships no hyperparameters for it): pass a shipped "
+                f"config name ({', '.join(shipped_names('zoo'))}) or a YAML file"
+            )
     if command == "train" and options.optimize and options.sampler == "auto" and importlib.util.find_spec("optunahub") is None:
         raise ZooConfigError("--sampler auto needs optunahub (pip install optunahub); use --sampler tpe or random")
+
+
+def _shipped_conf_file(args: list[str], options: argparse.Namespace) -> list[str]:
+    """``--conf-file iqn`` (a shipped name, not a file here) -> the shipped ``configs/zoo/iqn.yml``, in any install."""
+    conf = options.conf_file
+    if conf is None or Path(conf).exists() or Path(conf).suffix or conf not in shipped_names("zoo"):
+        return args
+    path = str(shipped("zoo", f"{conf}.yml"))
+    options.conf_file = path
+    out = list(args)
+    for i, arg in enumerate(out):
+        if arg in ("-conf", "--conf-file") and i + 1 < len(out) and out[i + 1] == conf:
+            out[i + 1] = path
+        elif arg in (f"-conf={conf}", f"--conf-file={conf}"):
+            out[i] = f"{arg.split('=', 1)[0]}={path}"
+    return out
 
 
 def _check_guider_args(command: str, options: argparse.Namespace) -> None:
@@ -158,9 +186,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{USAGE}\npython -m sb3_guider.zoo: error: unknown command {command!r}; choose from {COMMANDS}", file=sys.stderr
         )
         return 2
+    if importlib.util.find_spec("rl_zoo3") is None:
+        print(
+            f"python -m sb3_guider.zoo {command}: error: rl-zoo3 is not installed: pip install 'sb3-guider[zoo]' "
+            '(from a checkout: pip install -e ".[zoo]")',
+            file=sys.stderr,
+        )
+        return 2
     saved_argv = sys.argv
     try:
         options = _preparse(args)
+        args = _shipped_conf_file(args, options)
         _check_args(command, options)
         # Before the zoo builds its parser, so a package that registers algorithms is in time for --algo's choices,
         # and without the zoo's `except ImportError: pass`, so a broken package fails loudly.

@@ -206,3 +206,34 @@ def test_wrapper_arguments_are_checked_before_the_zoo_starts(tmp_path, capsys):
     assert f"error: --conf-file {tmp_path / 'missing.yml'}: no such file" in capsys.readouterr().err
     assert main(["fly"]) == 2 and "unknown command 'fly'; choose from ('train', 'enjoy')" in capsys.readouterr().err
     assert main([]) == 2 and main(["--help"]) == 0 and "python -m sb3_guider.zoo {train,enjoy}" in capsys.readouterr().out
+
+
+def test_train_without_conf_file_names_the_shipped_configs(capsys):
+    assert main(["train", "--algo", "iqn", "--env", MARITIME]) == 2
+    err = capsys.readouterr().err
+    assert "--algo iqn needs --conf-file (rl-zoo3 ships no hyperparameters for it)" in err and "ieqn, iqn, pgm_iqn" in err
+
+
+def test_without_rl_zoo3_the_error_says_what_to_install(monkeypatch, capsys):
+    import sb3_guider.zoo.cli as zoo_cli
+
+    real = zoo_cli.importlib.util.find_spec
+    monkeypatch.setattr(zoo_cli.importlib.util, "find_spec", lambda name, *a: None if name == "rl_zoo3" else real(name, *a))
+    assert main(["train", "--algo", "iqn", "--conf-file", "iqn"]) == 2
+    assert "rl-zoo3 is not installed: pip install 'sb3-guider[zoo]'" in capsys.readouterr().err
+
+
+def test_a_shipped_config_name_is_the_installed_file(tmp_path, monkeypatch):
+    import argparse
+
+    from sb3_guider.common.resources import shipped
+    from sb3_guider.zoo.cli import _shipped_conf_file
+
+    monkeypatch.chdir(tmp_path)
+    path = str(shipped("zoo", "pgm_iqn.yml"))
+    options = argparse.Namespace(conf_file="pgm_iqn")
+    assert _shipped_conf_file(["--algo", "iqn", "-conf", "pgm_iqn"], options) == ["--algo", "iqn", "-conf", path]
+    assert options.conf_file == path and Path(path).is_file()
+    assert _shipped_conf_file(["--conf-file=iqn"], argparse.Namespace(conf_file="iqn"))[0].endswith("configs/zoo/iqn.yml")
+    (tmp_path / "iqn").mkdir()  # a local folder or module of that name is left to rl-zoo3
+    assert _shipped_conf_file(["--conf-file", "iqn"], argparse.Namespace(conf_file="iqn")) == ["--conf-file", "iqn"]

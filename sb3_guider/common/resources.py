@@ -1,0 +1,57 @@
+"""The files shipped inside the package: presets, protocols, prompts and seed programs (``sb3_guider/configs/``).
+
+The repository's ``zoo_configs/`` is a link to that folder, so ``zoo_configs/train/iqn_maritime.yml`` and the like
+work from a checkout, and :func:`shipped` finds the same files in any install (``pip install .`` or a wheel).
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+from pathlib import Path
+
+#: The shipped folders, by what they hold.
+KINDS = ("eval", "evolution", "guidance", "reproduce", "train", "tune", "zoo")
+
+
+def config_root() -> Path:
+    """The ``configs`` folder of the installed package (a real folder: pip installs unpack the wheel)."""
+    return Path(str(importlib.resources.files("sb3_guider").joinpath("configs")))
+
+
+def shipped(*parts: str) -> Path:
+    """
+    A path inside the shipped configs, e.g. ``shipped("eval", "maritime.yml")``.
+
+    :param parts: Path components below ``configs/``.
+    :return: The path (it need not exist).
+    """
+    return config_root().joinpath(*parts)
+
+
+def shipped_names(kind: str) -> list[str]:
+    """The names (file stems) of the shipped YAML files of one kind, e.g. ``["maritime", "quick", ...]``."""
+    folder = shipped(kind)
+    return sorted(p.stem for p in folder.glob("*.yml")) if folder.is_dir() else []
+
+
+def resolve_config(value: str, kind: str, option: str) -> Path:
+    """
+    The file a ``--preset``/``--protocol``/``--config`` value means: an existing file path as given, else a
+    shipped name (``quick`` -> ``configs/<kind>/quick.yml``), from any working folder.
+
+    :param value: What the user typed.
+    :param kind: The shipped folder to look names up in (one of :data:`KINDS`).
+    :param option: The option's name, for the error message.
+    :raises ValueError: neither a file nor a shipped name (the message lists the shipped names).
+    """
+    path = Path(value)
+    if path.is_file():
+        return path
+    if not path.suffix and path.name == value:
+        candidate = shipped(kind, f"{value}.yml")
+        if candidate.is_file():
+            return candidate
+    names = ", ".join(shipped_names(kind)) or "none found"
+    if path.suffix:
+        raise ValueError(f"{option}: no such file {value!r} (or give a shipped name: {names})")
+    raise ValueError(f"{option}: no shipped {kind} file named {value!r} (shipped: {names}; or give a YAML path)")
