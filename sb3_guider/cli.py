@@ -76,7 +76,39 @@ def _method_specs(args: argparse.Namespace) -> list[Any]:
         specs.append(MethodSpec(**data))
     if not specs:
         raise ValueError("give at least one method (--methods or --method-json)")
+    for spec in specs:
+        _check_method_spec(spec)
     return specs
+
+
+def _check_method_spec(spec: Any) -> None:
+    """A spec's factory arguments and files, checked before any output is written (workers would fail late)."""
+    import inspect
+
+    from sb3_guider.commands import check_model_file
+    from sb3_guider.evaluation.methods import method_factory
+
+    factory = method_factory(spec.name)  # unknown name: ValueError listing the registered ones
+    try:
+        inspect.signature(factory).bind(**dict(spec.kwargs))
+    except TypeError as error:
+        missing = [
+            name
+            for name, p in inspect.signature(factory).parameters.items()
+            if p.default is inspect.Parameter.empty and p.kind is not p.VAR_KEYWORD and name not in spec.kwargs
+        ]
+        if missing:
+            example = json.dumps({"name": spec.name, "kwargs": {name: f"<{name}>" for name in missing}})
+            raise ValueError(
+                f"method {spec.name!r} needs {', '.join(missing)}: pass it as --method-json '{example}'"
+            ) from error
+        raise ValueError(f"method {spec.name!r}: {error}") from error
+    for name in ("checkpoint", "program", "path"):
+        value = spec.kwargs.get(name)
+        if isinstance(value, str) and name == "checkpoint":
+            check_model_file(value, f"method {spec.name!r}: checkpoint")
+        elif isinstance(value, str) and not Path(value).is_file():
+            raise ValueError(f"method {spec.name!r}: {name} {value}: no such file")
 
 
 def _evaluate(args: argparse.Namespace) -> int:

@@ -33,6 +33,27 @@ def config_hash(config: dict[str, Any]) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
+def check_model_file(path: str | os.PathLike[str], option: str) -> str:
+    """
+    Refuse, in one sentence, a model file that is not there (SB3's ``load`` would raise ``FileNotFoundError`` on
+    ``PATH.zip`` from deep inside) or is not a saved model (a zip archive).
+
+    :param path: The path as given (SB3 also accepts it without its ``.zip``).
+    :param option: What names it, for the message (``--checkpoint``).
+    :return: The path of the file that exists.
+    :raises ValueError: no such file, or not a zip archive.
+    """
+    import zipfile
+
+    text = os.fspath(path)
+    found = next((p for p in (text, f"{text}.zip") if os.path.isfile(p)), None)
+    if found is None:
+        raise ValueError(f"{option} {text}: no such file (a model saved by SB3's save(), e.g. final_model.zip)")
+    if not zipfile.is_zipfile(found):
+        raise ValueError(f"{option} {found}: not a saved model (SB3 saves a .zip archive)")
+    return found
+
+
 def file_digest(path: str, chunk: int = 1 << 20) -> str:
     """
     SHA-1 of a file's bytes (so that a replaced checkpoint of the same name counts as a changed config).

@@ -53,5 +53,5 @@ def resolve_config(value: str, kind: str, option: str) -> Path:
             return candidate
     names = ", ".join(shipped_names(kind)) or "none found"
     if path.suffix:
-        raise ValueError(f"{option}: no such file {value!r} (or give a shipped name: {names})")
+        raise ValueError(f"{option} {value} not found (or give a shipped name: {names})")
     raise ValueError(f"{option}: no shipped {kind} file named {value!r} (shipped: {names}; or give a YAML path)")

@@ -49,6 +49,7 @@ def evolve_main(args: argparse.Namespace) -> int:
     :param args: Parsed ``guider evolve`` arguments.
     :return: Exit status.
     """
+    from sb3_guider.commands import check_model_file
     from sb3_guider.evolution.fitness import DeploymentFitness
     from sb3_guider.evolution.ga import EvolutionConfig, run_evolution
     from sb3_guider.evolution.llm import PROMPT_ROOT, LLMOperator
@@ -64,6 +65,14 @@ def evolve_main(args: argparse.Namespace) -> int:
         tournament=args.tournament,
         seed=args.seed,
     )
+    check_model_file(args.checkpoint, "--checkpoint")
+    for name in ("trials", "max_steps", "workers"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    for name in ("seed_dir", "prompt_dir"):
+        folder = getattr(args, name)
+        if folder is not None and not os.path.isdir(folder):
+            raise ValueError(f"--{name.replace('_', '-')} {folder}: no such folder")
     fitness = DeploymentFitness(args.checkpoint, args.env, args.trials, args.workers, args.max_steps)
     operator: Operator
     if args.operator == "llm":
@@ -77,6 +86,8 @@ def evolve_main(args: argparse.Namespace) -> int:
     else:
         operator = ProgramOperator(args.seed_dir or DEFAULT_SEED_DIR)
     out = args.out or os.path.join("results", "evolve", args.env)
+    header = {"config": config.to_dict(), "operator": getattr(operator, "name", type(operator).__name__), **fitness.describe()}
+    _check_resume(out, json.loads(json.dumps(header)))  # as config.json holds it (lists, not tuples)
 
     def progress(generation: Any) -> None:
         best = generation.best
@@ -86,3 +97,42 @@ def evolve_main(args: argparse.Namespace) -> int:
     report = write_report(result, out)
     print(json.dumps({"out": out, "best": report["best"], "discarded_share": report["discarded_share"]}, indent=2))
     return 0
+
+
+def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(data, dict):
+        return {prefix: data}
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        flat.update(_flat(value, f"{prefix}.{key}" if prefix else str(key)))
+    return flat
+
+
+def _check_resume(out: str, header: dict[str, Any]) -> None:
+    """
+    Before the search writes ``config.json``: a folder whose run produced nothing (an earlier attempt that failed
+    before its first score) is started afresh; one with results and other settings is refused in one sentence that
+    names the settings that differ (``generations`` may change: a resume can extend a run).
+    """
+    from sb3_guider.evolution.ga import CONFIG_FILE, GENERATIONS_FILE, SCORES_FILE
+
+    config_path = os.path.join(out, CONFIG_FILE)
+    if not os.path.isfile(config_path):
+        return
+    produced = any(
+        os.path.getsize(p) > 0 for p in (os.path.join(out, f) for f in (SCORES_FILE, GENERATIONS_FILE)) if os.path.isfile(p)
+    )
+    if not produced:
+        os.remove(config_path)  # nothing to resume: the settings of the failed attempt bind nothing
+        return
+    try:
+        with open(config_path) as handle:
+            previous = json.load(handle)
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{config_path}: unreadable ({error}); use another --out") from error
+    before, now = _flat(previous), _flat(header)
+    differ = sorted(k for k in before.keys() | now.keys() if k != "config.generations" and before.get(k) != now.get(k))
+    if differ:
+        changes = "; ".join(f"{k}: {before.get(k)!r} there, {now.get(k)!r} now" for k in differ[:6])
+        more = f" (and {len(differ) - 6} more)" if len(differ) > 6 else ""
+        raise ValueError(f"{out} holds a run with other settings ({changes}{more}); use another --out or the same settings")

@@ -108,6 +108,23 @@ def test_cli_reports_bad_protocols_before_any_work(tmp_path, capsys):
     assert not (out / "results.jsonl").exists()
 
 
+def test_cli_checks_method_arguments_and_files_before_writing(tmp_path, capsys):
+    import yaml
+
+    good = tmp_path / "good.yml"
+    good.write_text(yaml.safe_dump(tiny_protocol_dict()))
+    out = tmp_path / "out"
+    assert main(["evaluate", "--methods", "iqn", "--protocol", str(good), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert 'method \'iqn\' needs checkpoint: pass it as --method-json \'{"name": "iqn", "kwargs"' in err
+    assert not out.exists()  # no results.jsonl of a run that cannot start
+    for checkpoint, message in ((tmp_path / "nope.zip", "no such file"), (good, "not a saved model")):
+        spec = json.dumps({"name": "iqn", "kwargs": {"checkpoint": str(checkpoint)}})
+        assert main(["evaluate", "--method-json", spec, "--protocol", str(good), "--out", str(out)]) == 2
+        assert f"checkpoint {checkpoint}: {message}" in capsys.readouterr().err
+        assert not out.exists()
+
+
 def test_cli_method_json(tmp_path, capsys):
     import yaml
 
