@@ -33,7 +33,7 @@ import sys
 import time
 import types
 from collections.abc import Callable
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -131,7 +131,43 @@ MATH_NAMES = frozenset(
         "tau",
     }
 )
-_VIEW_TYPES = (Situation, ObstacleView, RobotView)
+
+
+@dataclass(frozen=True)
+class RichSituation(Situation):
+    """
+    A :class:`~guider_envs.Situation` with what else a deployed robot has (every field defaults, so old programs and
+    old constructors keep working; programs that read none of these get the plain view at deployment).
+
+    :param uncertainty: ``U(s)`` of GUIDER Eq. 2 from the Phase-1 network's risk-neutral quantiles (the largest
+        gap over actions between the mean of the top and bottom 10 % of the quantiles), in return units.
+    :param quantile_spread: The same gap for the action with the highest mean (the spread of what the robot is
+        about to do), in return units.
+    :param water_speed: The robot's speed through the water (m/s, ``[0, max_speed]``): dead-reckoned from the
+        commanded accelerations, started from the forward ground speed at the episode's first observation.
+    :param current_x: Local current estimate, robot frame: ground velocity minus ``(water_speed, 0)`` (m/s).
+    :param current_y: Its lateral part.
+    :param current_speed: Its magnitude.
+    :param ttc_robot: Time (s) until the nearest-in-time perceived robot would touch this one at constant velocities
+        (0 at contact, ``inf`` when none approaches).
+    :param ttc_obstacle: The same for static obstacles.
+    """
+
+    uncertainty: float = 0.0
+    quantile_spread: float = 0.0
+    water_speed: float = 0.0
+    current_x: float = 0.0
+    current_y: float = 0.0
+    current_speed: float = 0.0
+    ttc_robot: float = math.inf
+    ttc_obstacle: float = math.inf
+
+
+#: Fields of :class:`RichSituation` beyond the plain view; those that need the network's quantiles.
+RICH_FIELDS = frozenset(f.name for f in fields(RichSituation)) - frozenset(f.name for f in fields(Situation))
+QUANTILE_FIELDS = frozenset({"uncertainty", "quantile_spread"})
+
+_VIEW_TYPES = (Situation, RichSituation, ObstacleView, RobotView)
 #: Attributes a program may read on the situation and its views.
 VIEW_ATTRIBUTES = frozenset({f.name for t in _VIEW_TYPES for f in fields(t)} | {"min_clearance"})
 #: Largest constant bound of ``range`` (and of iteration counts written as constants).
@@ -141,6 +177,11 @@ MAX_EXPONENT = 16
 #: Size limits of a program.
 MAX_SOURCE_CHARS = 20_000
 MAX_NODES = 4_000
+#: Deepest nesting of the syntax tree (module = depth 1). Every later layer (our visitor, RestrictedPython's
+#: transformer, the compiler, ``ast.unparse``) recurses over the tree, so a sum of 300 terms or 300 nested unary
+#: minus signs would raise ``RecursionError`` there; the depth is measured iteratively first. The seed library and
+#: the LLM's programs stay below 25.
+MAX_DEPTH = 60
 
 _STATEMENTS = (ast.Assign, ast.AugAssign, ast.If, ast.For, ast.Return, ast.Break, ast.Continue, ast.Pass, ast.Expr)
 _EXPRESSIONS = (
@@ -221,7 +262,26 @@ def parse_program(source: str) -> ast.Module:
         tree = ast.parse(source, mode="exec")
     except (SyntaxError, ValueError) as error:  # ValueError: null bytes
         raise ProgramRejected("syntax", str(error)) from error
+    except (RecursionError, MemoryError) as error:  # the parser's own recursion on extreme nesting
+        raise ProgramRejected("too-deep", f"the parser gave up ({type(error).__name__})") from error
+    depth = syntax_depth(tree)
+    if depth > MAX_DEPTH:
+        raise ProgramRejected("too-deep", f"the syntax tree is {depth} levels deep (at most {MAX_DEPTH})")
     return tree
+
+
+def syntax_depth(tree: ast.AST) -> int:
+    """
+    Depth of a syntax tree, measured without recursion (so it works on trees too deep for any visitor).
+
+    :param tree: The parsed program.
+    """
+    deepest, stack = 0, [(tree, 1)]
+    while stack:
+        node, depth = stack.pop()
+        deepest = max(deepest, depth)
+        stack.extend((child, depth + 1) for child in ast.iter_child_nodes(node))
+    return deepest
 
 
 def _is_docstring(node: ast.stmt) -> bool:
@@ -408,6 +468,18 @@ def check_static(source: str) -> ast.Module:
     return tree
 
 
+def program_fields(source: str) -> frozenset[str]:
+    """
+    The view attributes a (statically valid) program reads: it reads no other, since attribute access is only
+    written out (no ``getattr``). Tells the deployment whether the program needs :class:`RichSituation` views and
+    the network's quantiles.
+
+    :param source: The program text.
+    """
+    tree = parse_program(source)
+    return frozenset(n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr in VIEW_ATTRIBUTES)
+
+
 # ---------------------------------------------------------------------------------------------- run-time guards
 
 
@@ -501,48 +573,201 @@ def compile_program(source: str, filename: str = "<risk_alpha>") -> Callable[[Si
 # ------------------------------------------------------------------------------------------- test situations
 
 
-def random_situations(n: int, seed: int) -> list[Situation]:
-    """
-    Unit-test situations: edge cases (nothing perceived, contact, goal reached, standing still) and random ones.
+#: The range of every field the worlds can produce, which the unit tests cover to the edges: goals anywhere on
+#: the 50 m map (diagonal 70.7 m; a goal is never beyond it), own and other robots' ground speeds up to the steering
+#: limit plus a strong superposition of vortex currents (edge speeds up to 10 m/s each), up to 5 + 5 perceived
+#: objects anywhere from contact to the 15 m sensor edge, ``U(s)`` and the spread in return units (goal +50,
+#: collision -100: gaps up to a few hundred).
+WORLD_RANGES: dict[str, tuple[float, float]] = {
+    "goal_distance": (0.0, 72.0),
+    "speed": (0.0, 25.0),
+    "other_speed": (0.0, 25.0),
+    "object_distance": (1.6, 15.0),
+    "uncertainty": (0.0, 400.0),
+    "quantile_spread": (0.0, 400.0),
+    "water_speed": (0.0, 2.0),
+}
 
-    Random ones are decoded from random observations with 0 to 5 obstacles and robots inside the 15 m sensor,
-    goals up to 60 m away and speeds up to 3 m/s (currents included), as the robots see them.
+
+def time_to_contact(px: float, py: float, vx: float, vy: float, radius: float) -> float:
+    """
+    Earliest ``t >= 0`` with ``|p + v t| <= radius`` (0 if already inside, ``inf`` if never).
+
+    :param px: Relative position (m).
+    :param py: Its lateral part.
+    :param vx: Relative velocity (m/s).
+    :param vy: Its lateral part.
+    :param radius: Contact distance between the centres (m).
+    """
+    c = px * px + py * py - radius * radius
+    if c <= 0.0:
+        return 0.0
+    a = vx * vx + vy * vy
+    b = 2.0 * (px * vx + py * vy)
+    if a <= 1e-12 or b >= 0.0:
+        return math.inf
+    disc = b * b - 4.0 * a * c
+    if disc < 0.0:
+        return math.inf
+    return max(0.0, (-b - math.sqrt(disc)) / (2.0 * a))
+
+
+def enrich_situation(
+    base: Situation,
+    quantiles: np.ndarray | None = None,
+    water_speed: float | None = None,
+    uncertainty: float | None = None,
+    quantile_spread: float | None = None,
+) -> RichSituation:
+    """
+    The :class:`RichSituation` of a plain view.
+
+    :param base: The decoded situation.
+    :param quantiles: Risk-neutral quantiles ``(n_tau, n_actions)`` on the sorted midpoint grid (gives
+        ``uncertainty`` and ``quantile_spread``), or ``None``.
+    :param water_speed: The robot's speed through the water; ``None``: the forward ground speed, clipped at 0.
+    :param uncertainty: Given directly (tests), instead of from ``quantiles``.
+    :param quantile_spread: Given directly (tests).
+    """
+    if quantiles is not None:
+        q = np.sort(np.asarray(quantiles, dtype=float), axis=0)
+        m = max(1, math.floor(0.1 * q.shape[0] + 1e-9))
+        gaps = q[-m:].mean(axis=0) - q[:m].mean(axis=0)  # (n_actions,)
+        uncertainty = float(gaps.max())
+        quantile_spread = float(gaps[int(np.argmax(q.mean(axis=0)))])
+    u = max(0.0, base.vx) if water_speed is None else float(water_speed)
+    cx, cy = base.vx - u, base.vy
+    r = base.robot_radius
+    ttc_robot = min((time_to_contact(o.x, o.y, o.vx - base.vx, o.vy - base.vy, 2 * r) for o in base.robots), default=math.inf)
+    ttc_obstacle = min((time_to_contact(o.x, o.y, -base.vx, -base.vy, o.radius + r) for o in base.obstacles), default=math.inf)
+    values = {f.name: getattr(base, f.name) for f in fields(Situation)}
+    return RichSituation(
+        **values,
+        uncertainty=float(uncertainty or 0.0),
+        quantile_spread=float(quantile_spread or 0.0),
+        water_speed=u,
+        current_x=cx,
+        current_y=cy,
+        current_speed=math.hypot(cx, cy),
+        ttc_robot=ttc_robot,
+        ttc_obstacle=ttc_obstacle,
+    )
+
+
+def random_situations(n: int, seed: int) -> list[RichSituation]:
+    """
+    Unit-test situations: the edges of every field's range (:data:`WORLD_RANGES`), the most crowded scenes, and
+    random ones drawn over the full ranges.
+
+    Edges: nothing perceived (``min_clearance`` +inf), contact, goal reached, standing still, goals at 0, 60, 61, 65,
+    70.7 and 72 m, own and other speeds at 0, 2, 3, 3.05, 5, 12 and 25 m/s, 5 obstacles and 5 robots all at contact
+    distance and head-on at top speed, ``U(s)`` and spread at 0 and at their maximum. Random ones: 0 to 5 obstacles
+    and robots inside the sensor, goals uniform over the map's range, speeds half uniform in [0, 3] m/s and half
+    log-uniform up to the maximum, network fields uniform over their ranges.
 
     :param n: Number of random situations (after the edge cases).
     :param seed: Seed of ``numpy.random.default_rng``.
     """
     rng = np.random.default_rng(seed)
+    goal_max = WORLD_RANGES["goal_distance"][1]
+    speed_max = WORLD_RANGES["speed"][1]
+    other_max = WORLD_RANGES["other_speed"][1]
+    net_max = WORLD_RANGES["uncertainty"][1]
 
-    def observation(n_obstacles: int, n_robots: int, goal: float, speed: float, near: float) -> np.ndarray:
+    def draw_speed(top: float) -> float:
+        if rng.random() < 0.5:
+            return float(rng.uniform(0.0, 3.0))
+        return float(math.exp(rng.uniform(math.log(0.05), math.log(top))))
+
+    def observation(
+        n_obstacles: int,
+        n_robots: int,
+        goal: float,
+        speed: float,
+        near: float,
+        far: float = 15.0,
+        other: float | None = None,
+        head_on: bool = False,
+    ) -> np.ndarray:
         obs = np.zeros(39)
         angle = rng.uniform(-math.pi, math.pi)
         obs[0:2] = goal * math.cos(angle), goal * math.sin(angle)
-        heading = rng.uniform(-math.pi, math.pi)
+        heading = 0.0 if head_on else rng.uniform(-math.pi, math.pi)
         obs[2:4] = speed * math.cos(heading), speed * math.sin(heading)
-        distances = np.sort(rng.uniform(near, 15.0, size=n_obstacles + n_robots))
+        distances = np.sort(rng.uniform(near, far, size=n_obstacles + n_robots))
         for i in range(n_obstacles):
             a = rng.uniform(-math.pi, math.pi)
             obs[4 + 3 * i : 7 + 3 * i] = distances[i] * math.cos(a), distances[i] * math.sin(a), 1.0
         for j in range(n_robots):
-            a = rng.uniform(-math.pi, math.pi)
+            a = 0.1 * j if head_on else rng.uniform(-math.pi, math.pi)
             d = distances[n_obstacles + j]
-            v = rng.uniform(0.0, 3.0)
-            b = rng.uniform(-math.pi, math.pi)
+            v = rng.uniform(0.0, 3.0) if other is None else other
+            b = a + math.pi if head_on else rng.uniform(-math.pi, math.pi)
             obs[19 + 4 * j : 23 + 4 * j] = d * math.cos(a), d * math.sin(a), v * math.cos(b), v * math.sin(b)
         return obs
 
-    edge = [
+    edge_obs = [
         observation(0, 0, 30.0, 1.0, 1.0),  # nothing perceived: min_clearance is +inf
         observation(5, 5, 40.0, 2.0, 1.0),  # crowded and close
         observation(1, 0, 0.05, 0.0, 1.7),  # at the goal, standing still, obstacle at contact
         observation(0, 1, 10.0, 0.0, 1.61),  # a robot at contact
         observation(5, 0, 60.0, 3.0, 14.9),  # far goal, everything at the sensor edge
+        observation(5, 5, 0.0, 0.0, 1.6, 1.9),  # the most crowded scene: everything at contact, goal reached
+        observation(5, 5, goal_max, speed_max, 1.6, 1.9, other_max, head_on=True),  # crowded, head-on, top speeds
+        observation(5, 5, 65.0, 12.0, 1.6, 15.0, 12.0),  # crowded at strong-current speeds
     ]
-    randoms = [
-        observation(int(rng.integers(0, 6)), int(rng.integers(0, 6)), rng.uniform(0.1, 60.0), rng.uniform(0, 3), 1.0)
-        for _ in range(n)
-    ]
-    return [decode_situation(obs) for obs in [*edge, *randoms]]
+    for goal in (0.0, 60.0, 61.0, 65.0, 70.7, goal_max):
+        edge_obs.append(observation(2, 2, goal, 1.0, 2.0))
+    for speed in (0.0, 2.0, 3.0, 3.05, 5.0, 12.0, speed_max):
+        edge_obs.append(observation(2, 2, 30.0, speed, 2.0, other=speed))
+    edge_net = [(0.0, 0.0, 0.0), (net_max, net_max, 2.0), (net_max, 0.0, 1.0), (0.0, net_max, 0.5)]
+    situations = []
+    for k, obs in enumerate(edge_obs):
+        u, sp, w = edge_net[k % len(edge_net)]
+        situations.append(enrich_situation(decode_situation(obs), water_speed=w, uncertainty=u, quantile_spread=sp))
+    for _ in range(n):
+        obs = observation(
+            int(rng.integers(0, 6)),
+            int(rng.integers(0, 6)),
+            float(rng.uniform(0.0, goal_max)),
+            draw_speed(speed_max),
+            1.6,
+            other=draw_speed(other_max),
+        )
+        situations.append(
+            enrich_situation(
+                decode_situation(obs),
+                water_speed=float(rng.uniform(0.0, 2.0)),
+                uncertainty=float(rng.uniform(0.0, net_max)),
+                quantile_spread=float(rng.uniform(0.0, net_max)),
+            )
+        )
+    return situations
+
+
+def crowded_situations(seed: int, n: int = 20) -> list[RichSituation]:
+    """
+    The most crowded scenes (5 obstacles and 5 robots perceived), for the per-call time limit: a program's cost
+    grows with the objects it loops over, so it is timed where there are the most.
+
+    :param n: How many.
+    :param seed: Seed of the draws.
+    """
+    rng = np.random.default_rng([seed, 1])
+    out = []
+    for _ in range(n):
+        obs = np.zeros(39)
+        obs[0:2] = rng.uniform(-50, 50, size=2)
+        obs[2:4] = rng.uniform(-3, 3, size=2)
+        d = np.sort(rng.uniform(1.7, 15.0, size=10))
+        for i in range(5):
+            a = rng.uniform(-math.pi, math.pi)
+            obs[4 + 3 * i : 7 + 3 * i] = d[i] * math.cos(a), d[i] * math.sin(a), 1.0
+        for j in range(5):
+            a = rng.uniform(-math.pi, math.pi)
+            obs[19 + 4 * j : 23 + 4 * j] = d[5 + j] * math.cos(a), d[5 + j] * math.sin(a), *rng.uniform(-3, 3, size=2)
+        out.append(enrich_situation(decode_situation(obs), water_speed=1.0, uncertainty=10.0, quantile_spread=5.0))
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ the child
@@ -601,15 +826,22 @@ def run_tests(source: str, n_situations: int, seed: int, timing_calls: int, max_
                 "message": f"returned {value} on situation {index}",
                 "median_us": None,
             }
+    # Timed on the most crowded scenes: a loop over the perceived objects costs most there (a fourfold loop over
+    # objects runs at ~30 µs on an average scene but at ~300 µs on a full one).
+    timed = crowded_situations(seed)
     samples = []
     for call in range(timing_calls):
-        situation = situations[call % len(situations)]
+        situation = timed[call % len(timed)]
         start = time.perf_counter()
-        function(situation)
+        try:
+            function(situation)
+        except Exception as error:
+            message = f"{type(error).__name__}: {error} on a crowded timing situation"
+            return {"ok": False, "rule": "runtime-error", "message": message[:500], "median_us": None}
         samples.append(time.perf_counter() - start)
     median_us = float(np.median(samples)) * 1e6 if samples else 0.0
     if median_us > max_call_us:
-        message = f"median call {median_us:.1f} µs exceeds {max_call_us:.1f} µs"
+        message = f"median call {median_us:.1f} µs on the most crowded scenes exceeds {max_call_us:.1f} µs"
         return {"ok": False, "rule": "too-slow", "message": message, "median_us": median_us}
     return {"ok": True, "rule": None, "message": "passed", "median_us": median_us}
 

@@ -28,7 +28,14 @@ from pathlib import Path
 from typing import Any
 
 from sb3_guider.common.risk_adapters import FunctionRisk
-from sb3_guider.evolution.restricted import ProgramRejected, check_static, compile_program
+from sb3_guider.evolution.restricted import (
+    QUANTILE_FIELDS,
+    RICH_FIELDS,
+    ProgramRejected,
+    check_static,
+    compile_program,
+    program_fields,
+)
 
 _CHILD_SCRIPT = Path(__file__).with_name("restricted.py")
 
@@ -105,11 +112,15 @@ def check_in_process(source: str) -> ValidationResult | None:
         check_static(source)
     except ProgramRejected as error:
         return ValidationResult(False, error.rule, STATIC, error.message)
+    except (RecursionError, MemoryError) as error:  # a second net under the depth limit: never a traceback
+        return ValidationResult(False, "too-deep", STATIC, f"{type(error).__name__} in the static checks")
     try:
         compile_program(source)
     except ProgramRejected as error:
         layer = RESTRICTED if error.rule == "restricted" else STATIC
         return ValidationResult(False, error.rule, layer, error.message)
+    except (RecursionError, MemoryError) as error:
+        return ValidationResult(False, "too-deep", RESTRICTED, f"{type(error).__name__} in the restricted compiler")
     return None
 
 
@@ -250,4 +261,19 @@ def load_validated(path_or_source: str | os.PathLike[str], limits: SandboxLimits
     verdict = validate_program(source, limits)
     if not verdict.ok:
         raise ValueError(f"{filename} failed validation ({verdict.layer} layer, rule {verdict.rule}): {verdict.message}")
+    return deploy_unchecked(source, filename, **kwargs)
+
+
+def deploy_unchecked(source: str, filename: str = "<risk_alpha>", **kwargs: Any) -> FunctionRisk:
+    """
+    The deployment adapter of a program that has passed :func:`validate_program` already (the search holds the
+    verdicts): restricted compile, and rich views / quantiles exactly when the program reads such fields.
+
+    :param source: The validated program.
+    :param filename: Name in tracebacks.
+    :param kwargs: Passed to :class:`~sb3_guider.common.risk_adapters.FunctionRisk`.
+    """
+    used = program_fields(source)
+    kwargs.setdefault("rich", bool(used & RICH_FIELDS))
+    kwargs.setdefault("needs_quantiles", bool(used & QUANTILE_FIELDS))
     return FunctionRisk(compile_program(source, filename=filename), **kwargs)

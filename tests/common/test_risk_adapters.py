@@ -1,11 +1,15 @@
 """Ada-IQN and function adapters, with the cases of algorithms.md §2."""
 
+import math
+import time
+import warnings
+
 import numpy as np
 import pytest
 
 from guider_envs import Situation
 from sb3_guider.common.risk import RiskAdapter
-from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk, FunctionRisk
+from sb3_guider.common.risk_adapters import FALLBACK_RULE, AdaRisk, ARTRisk, FunctionRisk
 
 
 def obs_with(obstacles=(), robots=()):
@@ -48,17 +52,83 @@ def test_function_risk_calls_the_function_on_active_slots_only():
 
     def risk_alpha(s: Situation) -> float:
         calls.append(s)
-        return 0.1 if s.obstacles and s.obstacles[0].clearance < 5 else 2.0
+        return 0.1 if s.obstacles and s.obstacles[0].clearance < 5 else 0.0
 
     adapter = FunctionRisk(risk_alpha)
     batch = np.stack([obs_with(obstacles=[(5, 0, 1)]), np.zeros(39, dtype=np.float32), obs_with()])
-    np.testing.assert_allclose(adapter.alpha(batch), [0.1, 1.0, 1.0])  # 2.0 is clipped, the inactive slot skipped
+    np.testing.assert_allclose(adapter.alpha(batch), [0.1, 1.0, 1e-3])  # 0 is raised to min_alpha, inactive skipped
     assert len(calls) == 2
+    assert adapter.failures == {}
 
 
-def test_function_risk_rejects_non_finite_output_and_validates_untrusted_files(tmp_path):
-    with pytest.raises(ValueError, match="nan"):
-        FunctionRisk(lambda s: float("nan")).alpha(obs_with()[None])
+GARBAGE = {
+    "raised": lambda s: math.log(-1.0),
+    "non-finite": lambda s: float("nan"),
+    "out-of-range": lambda s: 2.0,
+    "output-type": lambda s: "0.5",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(GARBAGE))
+def test_function_risk_falls_back_to_the_named_rule_and_warns_once(kind):
+    adapter = FunctionRisk(GARBAGE[kind])
+    batch = np.stack([obs_with(obstacles=[(5, 0, 1)]), obs_with()])  # Ada: 0.32 and 1.0
+    with pytest.warns(RuntimeWarning, match=f"{kind}.*{FALLBACK_RULE}"):
+        first = adapter.alpha(batch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once: the second call is silent
+        second = adapter.alpha(batch)
+    np.testing.assert_allclose(first, [0.32, 1.0], atol=1e-6)
+    np.testing.assert_allclose(second, first)
+    assert adapter.failures == {kind: 4}
+
+
+def test_function_risk_interrupts_an_overrun_and_stops_calling():
+    calls = []
+
+    def slow(s):
+        calls.append(1)
+        t = 0
+        for i in range(10**8):  # seconds of pure Python: interrupted at the budget
+            t += i
+        return 0.5
+
+    adapter = FunctionRisk(slow, max_call_seconds=0.05)
+    start = time.perf_counter()
+    with pytest.warns(RuntimeWarning, match="overrun"):
+        alphas = adapter.alpha(np.stack([obs_with(obstacles=[(5, 0, 1)]), obs_with()]))
+    assert time.perf_counter() - start < 2.0
+    np.testing.assert_allclose(alphas, [0.32, 1.0], atol=1e-6)
+    assert adapter.disabled and len(calls) == 1  # the second slot no longer calls it
+    np.testing.assert_allclose(adapter.alpha(obs_with()[None]), [1.0])
+    assert len(calls) == 1
+
+
+def test_function_risk_rich_situations_track_the_water_speed_and_read_quantiles():
+    seen = []
+
+    def risk_alpha(s):
+        seen.append(s)
+        return 0.5
+
+    adapter = FunctionRisk(risk_alpha, needs_quantiles=True)
+    obs = obs_with(robots=[(10, 0, -1, 0)])
+    obs[2:4] = [1.5, 0.0]
+    adapter.reset(np.ones(1, dtype=bool))
+    quantiles = np.tile(np.linspace(-10, 10, 32)[:, None], (1, 9))  # (n_tau, n_actions)
+    quantiles[:, 4] *= 2  # action 4: twice the spread, and the same mean
+    adapter.alpha(obs[None], quantiles[None])
+    s = seen[-1]
+    assert s.water_speed == pytest.approx(1.5) and s.current_speed == pytest.approx(0.0)
+    assert s.ttc_robot == pytest.approx((10 - 1.6) / 2.5)  # closing at 2.5 m/s from 8.4 m
+    assert s.uncertainty == pytest.approx(2 * (np.mean(np.linspace(-10, 10, 32)[-3:]) * 2))
+    adapter.observe_actions(obs[None], np.array([8]), lambda taus: None)  # full throttle: u grows
+    adapter.alpha(obs[None], quantiles[None])
+    assert seen[-1].water_speed > 1.5
+    assert seen[-1].current_x == pytest.approx(1.5 - seen[-1].water_speed)
+
+
+def test_function_risk_validates_untrusted_files(tmp_path):
     path = tmp_path / "policy.py"
     path.write_text("def risk_alpha(s):\n    return min(1.0, s.goal_distance / math.e / 10)\n")
     adapter = FunctionRisk.from_file(path)  # untrusted: validated in the sandbox, then compiled restricted

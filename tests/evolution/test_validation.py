@@ -1,5 +1,6 @@
 """The validation gate: the hostile corpus is rejected by the named layer and rule, allowed programs pass."""
 
+import ast
 import math
 import os
 from pathlib import Path
@@ -9,8 +10,16 @@ import pytest
 from RestrictedPython import compile_restricted_exec
 
 from guider_envs import decode_situation
+from sb3_guider.common.risk_adapters import FunctionRisk
 from sb3_guider.evolution import SandboxLimits, load_seed_library, load_validated, validate_program
-from sb3_guider.evolution.restricted import _guarded_getattr, random_situations
+from sb3_guider.evolution.restricted import (
+    MAX_DEPTH,
+    WORLD_RANGES,
+    _guarded_getattr,
+    crowded_situations,
+    random_situations,
+    syntax_depth,
+)
 
 # Child limits small enough that the bombs are stopped quickly.
 FAST = SandboxLimits(wall_seconds=8.0, cpu_seconds=1.0, memory_mb=128.0, n_situations=40)
@@ -94,6 +103,38 @@ HOSTILE = {
     "bool-output": (program("return True"), "sandbox", {"output-type"}),
     "division-by-zero": (program("return 1.0 / (s.speed - s.speed)"), "sandbox", {"runtime-error"}),
     "index-out-of-range": (program("return min(1.0, s.obstacles[7].clearance)"), "sandbox", {"runtime-error"}),
+    # issue 26 (a): legal-looking but deep expressions; every later layer recursed into a RecursionError
+    "sum-of-300-terms": (program("return min(1.0, 0.0" + " + 0.001" * 300 + ")"), "static", {"too-deep"}),
+    "300-unary-minus": (program("return 0.5 + " + "-" * 300 + "0.0"), "static", {"too-deep"}),
+    "3000-unary-minus": (program("return 0.5 + " + "-" * 3000 + "0.0"), "static", {"too-deep"}),
+    # issue 26 (b): misbehaviour behind a branch the old random situations never reached (goals <= 60 m,
+    # speeds <= 3 m/s, the per-call time on average scenes only)
+    "cpu-bomb-far-goal": (
+        program(
+            "t = 0\nif s.goal_distance > 61:\n    for a in range(256):\n        for b in range(256):\n"
+            "            for c in range(256):\n                t += 1\nreturn 0.5"
+        ),
+        "sandbox",
+        {"cpu-time", "wall-time"},
+    ),
+    "log-domain-on-a-branch": (
+        program("if s.goal_distance > 61:\n    return math.log(-1)\nreturn 0.5"),
+        "sandbox",
+        {"runtime-error"},
+    ),
+    "huge-list-when-fast": (
+        program("if s.speed > 3.05:\n    x = [0.0]\n    for i in range(33):\n        x = x + x\nreturn 0.5"),
+        "sandbox",
+        {"memory", "crash"},
+    ),
+    "fourfold-loop-over-objects": (
+        program(
+            "t = 0.0\nobjs = list(s.obstacles) + list(s.robots)\nfor a in objs:\n    for b in objs:\n"
+            "        for c in objs:\n            for d in objs:\n                t += 0.0\nreturn 0.5"
+        ),
+        "sandbox",
+        {"too-slow"},
+    ),
     "too-slow": (
         program("t = 0.0\nfor a in range(200):\n    for b in range(50):\n        t += 0.0\nreturn 0.5"),
         "sandbox",
@@ -114,6 +155,34 @@ def test_hostile_program_is_rejected(name):
     assert os.getcwd() == cwd
     assert math.sqrt(4.0) == 2.0
     assert not SENTINEL.exists()
+
+
+def test_deep_programs_are_rejected_by_every_entry_point(tmp_path):
+    deep = HOSTILE["300-unary-minus"][0]
+    path = tmp_path / "deep.py"
+    path.write_text(deep)
+    with pytest.raises(ValueError, match="too-deep"):
+        FunctionRisk.from_file(path)
+    with pytest.raises(ValueError, match="too-deep"):
+        load_validated(deep, FAST)
+    assert syntax_depth(ast.parse(dict(load_seed_library())["forward_prediction"])) < MAX_DEPTH
+
+
+def test_test_situations_cover_the_full_range_of_every_field():
+    situations = random_situations(200, 0)
+    goals = [s.goal_distance for s in situations]
+    speeds = [s.speed for s in situations]
+    others = [math.hypot(r.vx, r.vy) for s in situations for r in s.robots]
+    assert min(goals) < 0.1 and max(goals) >= WORLD_RANGES["goal_distance"][1] - 0.5
+    assert sum(g > 61 for g in goals) >= 20  # beyond the old 60 m, with random ones too
+    assert min(speeds) == 0.0 and max(speeds) >= WORLD_RANGES["speed"][1] - 0.5
+    assert sum(v > 3.05 for v in speeds) >= 20
+    assert max(others) >= WORLD_RANGES["other_speed"][1] - 0.5
+    assert any(len(s.obstacles) == 5 and len(s.robots) == 5 and s.min_clearance < 0.3 for s in situations)
+    assert any(s.min_clearance == math.inf for s in situations)
+    assert max(s.uncertainty for s in situations) == WORLD_RANGES["uncertainty"][1]
+    assert min(s.uncertainty for s in situations) == 0.0
+    assert all(len(s.obstacles) == 5 and len(s.robots) == 5 for s in crowded_situations(0))
 
 
 def test_layers_beneath_our_rules_stop_escapes_too():
