@@ -69,7 +69,8 @@ class PGMGuidance(BaseCallback):
         for name, value in (("lam_start", lam_start), ("lam_end", lam_end)):
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {value!r}")
-        self._pgm_source = pgm
+        # A path is read now, so a missing or wrong file fails here, not inside learn() after the model was built.
+        self._pgm_source = pgm if pgm is None or isinstance(pgm, PolicyGuidanceModel) else PolicyGuidanceModel.load(pgm)
         self.percentile, self.window, self.min_history = percentile, window, min_history
         self.schedule = linear_lambda(lam_start, lam_end, lam_end_fraction)
         self.mode: MixMode = mode

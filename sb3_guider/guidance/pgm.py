@@ -265,8 +265,21 @@ class PolicyGuidanceModel(nn.Module):
 
     @classmethod
     def load(cls, path: str | Path) -> PolicyGuidanceModel:
-        """Load a model saved by :meth:`save` (``weights_only``: no code is unpickled). Returned in eval mode."""
-        data = th.load(path, map_location="cpu", weights_only=True)
+        """
+        Load a model saved by :meth:`save` (``weights_only``: no code is unpickled). Returned in eval mode.
+
+        :raises FileNotFoundError: no such file.
+        :raises ValueError: the file is not a PGM file (another file, a corrupt one), named in the message.
+        """
+        import pickle
+
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{path}: no such PGM file (guider distill writes one, e.g. results/distill/pgm.pt)")
+        try:
+            data = th.load(path, map_location="cpu", weights_only=True)
+        except (pickle.UnpicklingError, EOFError, KeyError, RuntimeError, ValueError, TypeError) as error:
+            # a text file fails as KeyError (its first byte read as a pickle opcode), a truncated one as EOFError...
+            raise ValueError(f"{path} is not a PGM file ({PGM_FORMAT}, written by guider distill)") from error
         if not isinstance(data, dict) or data.get("format") != PGM_FORMAT:
             raise ValueError(f"{path} is not a PGM file ({PGM_FORMAT})")
         model = cls(PGMConfig(**data["config"]))

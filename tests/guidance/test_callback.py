@@ -88,3 +88,16 @@ def test_every_iqn_family_policy_alias_round_trips_a_pgm(tmp_path):
         model.learn(9, callback=PGMGuidance(constant_pgm(2)))
         model.save(tmp_path / "m.zip")
         assert isinstance(algo.load(tmp_path / "m.zip").policy.pgm, PolicyGuidanceModel), (algo.__name__, policy)
+
+
+def test_a_pgm_file_is_read_when_the_callback_is_made(tmp_path):
+    """the README's quick start without pgm.pt: the error comes at PGMGuidance(...), before any model is built"""
+    import pytest
+
+    with pytest.raises(FileNotFoundError, match=r"missing\.pt: no such PGM file \(guider distill writes one"):
+        PGMGuidance(tmp_path / "missing.pt")
+    (tmp_path / "notes.pt").write_text("hello\n")
+    with pytest.raises(ValueError, match=r"notes\.pt is not a PGM file"):
+        PGMGuidance(tmp_path / "notes.pt")
+    path = constant_pgm(4).save(tmp_path / "pgm.pt")
+    assert isinstance(PGMGuidance(path)._pgm_source, PolicyGuidanceModel)

@@ -138,3 +138,13 @@ def test_numpy_path_matches_torch():
     assert (br_t.numpy() == br_n).all()
     times = time_inference(fast, (1, 12), repeats=5)
     assert set(times) == {1, 12} and all(t > 0 for t in times.values())
+
+
+@pytest.mark.parametrize("content", [b"hello\n", b"", b"PK\x03\x04garbage", b"\x80\x02garbage"])
+def test_a_file_that_is_not_a_pgm_is_named(tmp_path, content):
+    path = tmp_path / "labels.txt"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=r"labels\.txt is not a PGM file"):
+        PolicyGuidanceModel.load(path)
+    with pytest.raises(FileNotFoundError, match=r"nope\.pt: no such PGM file"):
+        PolicyGuidanceModel.load(tmp_path / "nope.pt")
