@@ -8,13 +8,14 @@ self-contained training set.
 
 from __future__ import annotations
 
+import functools
 import json
 import sqlite3
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -66,21 +67,56 @@ class LabelledSet:
         return len(self.keys)
 
 
+class LabelStoreError(ValueError):
+    """The label file is not a SQLite database, or a damaged one (the message names the file)."""
+
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _named_errors(method: _F) -> _F:
+    """SQLite's corruption errors (``file is not a database``, ``disk image is malformed``) as a LabelStoreError."""
+
+    @functools.wraps(method)
+    def wrapper(self: LabelStore, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.DatabaseError as error:
+            if isinstance(error, sqlite3.OperationalError):  # locked, read-only...: not the file's content
+                raise
+            raise self._damaged(error) from error
+
+    return wrapper  # type: ignore[return-value]
+
+
 class LabelStore:
     """
     Labels of any number of teachers in one SQLite file.
 
     :param path: The database file (created with its folder if missing).
+    :raises LabelStoreError: the file exists but is not a SQLite database (also raised by the methods that find a
+        damaged one).
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._db = sqlite3.connect(self.path)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=NORMAL")  # with WAL: durable across process crashes
-        self._db.executescript(_SCHEMA)
-        self._db.commit()
+        try:
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")  # with WAL: durable across process crashes
+            self._db.executescript(_SCHEMA)
+            self._db.commit()
+        except sqlite3.DatabaseError as error:
+            self._db.close()
+            if isinstance(error, sqlite3.OperationalError):
+                raise
+            raise self._damaged(error) from error
+
+    def _damaged(self, error: sqlite3.DatabaseError) -> LabelStoreError:
+        return LabelStoreError(
+            f"{self.path} is not a readable label store (SQLite: {error}); move it aside to label again, or restore it"
+        )
 
     def close(self) -> None:
         """Close the database."""
@@ -92,11 +128,13 @@ class LabelStore:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    @_named_errors
     def done_keys(self, teacher: str, include_failures: bool = True) -> set[str]:
         """Snapshot keys that already have a result from ``teacher`` (labels, and failures unless excluded)."""
         query = "SELECT key FROM labels WHERE teacher = ?" + ("" if include_failures else " AND ok = 1")
         return {row[0] for row in self._db.execute(query, (teacher,))}
 
+    @_named_errors
     def put(self, teacher: str, snapshots: Sequence[Snapshot], results: Sequence[Label | LabelFailure]) -> None:
         """Store one batch of results (and their snapshots) in a single transaction."""
         if len(snapshots) != len(results):
@@ -118,19 +156,27 @@ class LabelStore:
                     raise TypeError(f"a teacher returned {type(r).__name__}, expected Label or LabelFailure")
             self._db.executemany("INSERT OR REPLACE INTO labels VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
 
+    @_named_errors
     def counts(self, teacher: str) -> dict[str, int]:
         """``{"labels": ..., "failures": ...}`` of one teacher."""
         rows = dict(self._db.execute("SELECT ok, COUNT(*) FROM labels WHERE teacher = ? GROUP BY ok", (teacher,)).fetchall())
         return {"labels": int(rows.get(1, 0)), "failures": int(rows.get(0, 0))}
 
+    @_named_errors
     def teachers(self) -> list[str]:
         """Identities of the teachers with results in this file."""
         return [row[0] for row in self._db.execute("SELECT DISTINCT teacher FROM labels ORDER BY teacher")]
 
     def failures(self, teacher: str) -> Iterator[tuple[str, str, str]]:
         """``(key, error, raw)`` of every failure of ``teacher``."""
-        yield from self._db.execute("SELECT key, error, raw FROM labels WHERE teacher = ? AND ok = 0", (teacher,))
+        try:
+            yield from self._db.execute("SELECT key, error, raw FROM labels WHERE teacher = ? AND ok = 0", (teacher,))
+        except sqlite3.DatabaseError as error:
+            if isinstance(error, sqlite3.OperationalError):
+                raise
+            raise self._damaged(error) from error
 
+    @_named_errors
     def rationale(self, key: str, teacher: str) -> str | None:
         """The stored rationale of one label (``None`` if absent or failed)."""
         row = self._db.execute(
@@ -138,6 +184,7 @@ class LabelStore:
         ).fetchone()
         return None if row is None else str(row[0])
 
+    @_named_errors
     def load(self, teacher: str) -> LabelledSet:
         """All successful labels of ``teacher``, ordered by snapshot key (a stable order for splits)."""
         rows = self._db.execute(
