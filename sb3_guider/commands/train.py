@@ -174,7 +174,16 @@ def load_preset(path: str | os.PathLike[str] | None, algo: str) -> tuple[dict[st
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"--config {file}: {key} must be a positive integer, got {value!r}")
     hyper = {k: _check_value(k, v, parameters[k].default) for k, v in data.items() if k not in RUN_KEYS}
+    for key, low in POSITIVE_KEYS.items():
+        value = hyper.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
+            kind = "a positive integer" if low == 1 else f"an integer >= {low}"
+            raise ValueError(f"--config {file}: {key} must be {kind}, got {value!r}")
     return run, hyper
+
+
+#: Constructor arguments that SB3 would accept and then misuse (a negative buffer_size becomes a 1-row buffer).
+POSITIVE_KEYS = {"buffer_size": 1, "batch_size": 1, "target_update_interval": 1, "learning_starts": 0}
 
 
 # ---------------------------------------------------------------------- step counting

@@ -65,6 +65,8 @@ class _MaskedAddMixin:
     ) -> None:
         if optimize_memory_usage:
             raise ValueError(f"{type(self).__name__} does not support optimize_memory_usage=True")
+        if isinstance(buffer_size, bool) or not isinstance(buffer_size, (int, np.integer)) or buffer_size < 1:
+            raise ValueError(f"buffer_size must be a positive integer (transitions kept), got {buffer_size!r}")
         # Rows are stored in one column (n_envs=1), so SB3's sampling and _get_samples work unchanged (the 1-step
         # Box buffer's _get_samples only skips SB3's column draw and a copy). The slot
         # count is read from each add() call, so a loaded buffer works with a VecEnv of any size.

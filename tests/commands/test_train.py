@@ -188,3 +188,27 @@ def test_step_conversion_matches_the_paper_curriculum():
     assert abs(timesteps_for(1_500_000, 21, curriculum) - 7_625_000) <= 21
     assert abs(joint_steps_after(7_625_000, 21, curriculum) - 1_500_000) <= 7
     assert joint_steps_after(21 * 10, 21, curriculum) == 70
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("buffer_size: -5", "buffer_size must be a positive integer, got -5"),
+        ("learning_starts: -1", "learning_starts must be an integer >= 0"),
+    ],
+)
+def test_a_nonsense_size_in_the_preset_is_named(tmp_path, capsys, line, message):
+    preset = tmp_path / "bad.yml"
+    preset.write_text(f"{line}\n")
+    assert main(["train", "--timesteps", "100", "--out", str(tmp_path / "run"), "--config", str(preset)]) == 2
+    assert f"--config {preset}: {message}" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_replay_buffer_refuses_a_nonpositive_size():
+    from gymnasium import spaces
+
+    from sb3_guider import MultiRobotReplayBuffer
+
+    with pytest.raises(ValueError, match="buffer_size must be a positive integer"):
+        MultiRobotReplayBuffer(-5, spaces.Box(-1, 1, (3,)), spaces.Discrete(9))
