@@ -53,6 +53,29 @@ TARGET_MODES = ("per_tau_max", "greedy")
 _ROWS_PER_DRAW = 16_384
 
 
+def _refuse_joint_env(algorithm: str, env: Any) -> None:
+    """
+    A guider env id or a joint env (one ``MultiDiscrete`` action per robot) is not what the algorithm learns on:
+    say what to build instead of SB3's action-space assertion.
+    """
+    from gymnasium import spaces
+
+    if isinstance(env, str):
+        from guider_envs.registration import ENV_IDS
+
+        if env.split(":")[-1] not in ENV_IDS:
+            return
+        what, env_id = f"{env!r} (gym.make)", env.split(":")[-1]
+    elif isinstance(getattr(env, "action_space", None), spaces.MultiDiscrete):
+        what, env_id = f"a {type(env).__name__} with action space {env.action_space}", "guider/Maritime-v0"
+    else:
+        return
+    raise ValueError(
+        f"{algorithm} learns on one VecEnv slot per robot, but {what} is one joint env with a MultiDiscrete action "
+        f"(one action per robot): pass sb3_guider.make_multi_robot_vec_env({env_id!r}) or a MultiRobotVecEnv instead"
+    )
+
+
 def _check_positive_int(name: str, value: Any) -> None:
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -193,6 +216,7 @@ class IQN(OffPolicyAlgorithm):
         if risk_adapter is not None and not isinstance(risk_adapter, RiskAdapter):
             raise ValueError(f"risk_adapter must implement reset(slot_mask) and alpha(observations), got {risk_adapter!r}")
         train_freq_transitions = _transitions_of(train_freq)
+        _refuse_joint_env(type(self).__name__, env)
 
         super().__init__(
             policy,
