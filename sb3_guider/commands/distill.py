@@ -190,11 +190,12 @@ def _run_stage(
     if not force and log.finished(stage, digest) and all(p.exists() for p in outputs):
         print(f"[distill] {stage}: up to date ({digest}), skipped")
         return digest, False
-    print(f"[distill] {stage}: running ({digest})")
+    print(f"[distill] {stage}: running ({digest})", flush=True)
     log.start(stage)
     t0 = time.perf_counter()
     info = work()
     log.mark(stage, digest, config, time.perf_counter() - t0, info)
+    print(f"[distill] {stage}: finished in {time.perf_counter() - t0:.1f} s", flush=True)
     return digest, True
 
 
@@ -231,6 +232,7 @@ def run_distill(args: argparse.Namespace) -> dict[str, Any]:
     def collect() -> dict[str, Any]:
         from sb3_guider.guidance import collect_snapshots, save_snapshots
 
+        print(f"[distill] collect: {args.snapshots:,} snapshots driven by {args.behaviour} over the curriculum", flush=True)
         snaps = collect_snapshots(
             args.behaviour,
             args.snapshots,

@@ -459,6 +459,18 @@ def _run_command(argv: list[str], log_file: str | None = None) -> int:
             raise
 
 
+#: Sub-commands that draw a progress bar on stderr unless given ``--no-progress``.
+PROGRESS_COMMANDS = ("train", "distill", "evaluate")
+
+
+def _with_progress(argv: list[str]) -> list[str]:
+    """
+    A unit run alone shows its own progress bar on stderr (under the ``[reproduce i/n]`` line): its ``--no-progress``,
+    part of the unit's hash since the first presets, is dropped at run time (it changes no result).
+    """
+    return [arg for arg in argv if arg != "--no-progress"] if argv and argv[0] in PROGRESS_COMMANDS else argv
+
+
 def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
     """
     Run one unit unless it is finished; return what happened (``"skipped"``, ``"ran"``).
@@ -472,7 +484,7 @@ def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
     start = time.perf_counter()
     info: dict[str, Any] = {}
     if unit.argv is not None:
-        code = _run_command(unit.argv + unit.run_flags)
+        code = _run_command(_with_progress(unit.argv) + unit.run_flags)
         if code != 0:
             raise ValueError(f"{unit.key}: `guider {unit.argv[0]}` exited with status {code}")
     if unit.action is not None:
@@ -513,6 +525,8 @@ def run_units_side_by_side(units: Sequence[Unit], log: StageLog, first: int, tot
                 if digest is None:
                     continue
                 argv = [*(unit.argv or []), *unit.run_flags]
+                if argv and argv[0] in PROGRESS_COMMANDS and "--no-progress" not in argv:
+                    argv.append("--no-progress")  # a bar redrawn in a log file is noise
                 output = logs / f"{unit.key.replace('/', '_')}.log"
                 print(f"{prefix}: running, output in {output}", flush=True)
                 print(f"  $ guider {shlex.join(argv)}", flush=True)

@@ -34,7 +34,7 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_guider.commands import file_digest
-from sb3_guider.common.callbacks import LearningCurveCallback
+from sb3_guider.common.callbacks import LearningCurveCallback, TrainingProgressCallback
 
 #: Preset keys that configure the run rather than the algorithm.
 RUN_KEYS = ("n_timesteps", "n_slots", "stage_steps")
@@ -110,7 +110,8 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         "(needs a C++ compiler; ~4 s of compiling per process, 23 s with an empty compile cache, then faster updates; the "
         "same results up to float rounding)",
     )
-    parser.add_argument("--verbose", type=int, default=0)
+    parser.add_argument("--verbose", type=int, default=0, help="SB3 verbosity (1: SB3's log tables on stdout)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (on stderr: slot steps, stage, success)")
     parser.set_defaults(func=train_main)
     return parser
 
@@ -465,7 +466,7 @@ def _run_resolved(args: argparse.Namespace, config: dict[str, Any]) -> dict[str,
             remaining,
             callback=_callbacks(args, config, venv, checkpoints),
             reset_num_timesteps=resumed_from is None,
-            tb_log_name=args.algo.upper(),
+            tb_log_name=tb_log_name(args.algo, config["guidance"] is not None),
             log_interval=args.log_interval,
         )
     else:
@@ -483,6 +484,11 @@ def _run_resolved(args: argparse.Namespace, config: dict[str, Any]) -> dict[str,
     }
 
 
+def tb_log_name(algo: str, guided: bool) -> str:
+    """TensorBoard run name: ``IQN``, ``IEQN``, or ``PGM-IQN`` for a guided run (so it is told apart from plain IQN)."""
+    return f"PGM-{algo.upper()}" if guided else algo.upper()
+
+
 def _callbacks(args: argparse.Namespace, config: dict[str, Any], venv: Any, checkpoints: Path) -> list[BaseCallback]:
     from stable_baselines3.common.callbacks import CheckpointCallback
 
@@ -494,6 +500,8 @@ def _callbacks(args: argparse.Namespace, config: dict[str, Any], venv: Any, chec
             venv, save_freq, checkpoints, args.keep_buffers
         ),  # after the checkpoint: its JSON marks it complete
         LearningCurveCallback(Path(args.out) / "curve.csv", args.curve_every),
+        # last: the bar, and the final log dump (TensorBoard scalars even for a run shorter than --log-interval)
+        TrainingProgressCallback(bar=not getattr(args, "no_progress", False), desc=f"train {Path(args.out).name}"),
     ]
     if config["guidance"] is not None:
         from sb3_guider.guidance import PGMGuidance

@@ -785,7 +785,7 @@ def train_trial(ctx: TuneContext, params: dict[str, Any], folder: Path) -> Path:
     :param folder: The trial's folder (``model.zip``, ``curve.csv``).
     :return: The saved model.
     """
-    from sb3_guider.common.callbacks import LearningCurveCallback
+    from sb3_guider.common.callbacks import LearningCurveCallback, TrainingProgressCallback
     from sb3_guider.guidance import PGMGuidance
 
     preset = ctx.preset
@@ -798,8 +798,9 @@ def train_trial(ctx: TuneContext, params: dict[str, Any], folder: Path) -> Path:
     callbacks = [
         PGMGuidance(ctx.pgm, verbose=ctx.verbose, **guidance),
         LearningCurveCallback(folder / "curve.csv", curve_every),
+        TrainingProgressCallback(desc=f"trial {folder.name}"),  # a bar on stderr: a trial trains for minutes
     ]
-    model.learn(preset.n_timesteps, callback=callbacks, tb_log_name="IQN")
+    model.learn(preset.n_timesteps, callback=callbacks, tb_log_name="PGM-IQN")
     path = folder / "model.zip"
     model.save(path)
     venv.close()

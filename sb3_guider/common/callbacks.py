@@ -1,9 +1,11 @@
-"""Training callbacks shared by the commands: the learning curve of a multi-robot run (GUIDER Fig. 4 and 6)."""
+"""Training callbacks shared by the commands: the learning curve of a multi-robot run (GUIDER Fig. 4 and 6) and
+the progress of a long run (a bar on stderr, and the log dump at its end)."""
 
 from __future__ import annotations
 
 import csv
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +81,59 @@ class LearningCurveCallback(BaseCallback):
         with self.path.open("a", newline="") as file:
             csv.writer(file).writerow([format_csv_value(value) for value in row])
         self._window.clear()
+
+
+class TrainingProgressCallback(BaseCallback):
+    """
+    What a long ``learn()`` shows: a tqdm bar of SB3 timesteps (slot steps) on stderr, with the curriculum stage
+    and the success share of the recent robot episodes (SB3's ``progress_bar=True`` needs rich and shows neither),
+    and, at the end, one more log dump, so that a run shorter than ``log_interval`` robot episodes still writes its
+    TensorBoard scalars (SB3 dumps only every ``log_interval`` episodes).
+
+    :param bar: Show the bar (``False``: only the final dump).
+    :param desc: The bar's label.
+    :param refresh: VecEnv steps between updates of the bar's stage and success share.
+    """
+
+    def __init__(self, bar: bool = True, desc: str = "train", refresh: int = 200) -> None:
+        super().__init__()
+        self.show_bar, self.desc, self.refresh = bar, desc, refresh
+        self.bar: Any = None
+        self._outcomes: list[bool] = []
+
+    def _on_training_start(self) -> None:
+        if self.show_bar:
+            from tqdm import tqdm
+
+            total = int(self.locals["total_timesteps"]) - int(self.model.num_timesteps)  # as SB3's ProgressBarCallback
+            self.bar = tqdm(total=total, desc=self.desc, unit="step", unit_scale=True, file=sys.stderr, dynamic_ncols=True)
+
+    def _on_step(self) -> bool:
+        if self.bar is None:
+            return True
+        for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
+            if done and "episode" in info:
+                self._outcomes.append(bool(info.get("is_success")))
+        self.bar.update(self.training_env.num_envs)
+        if self.n_calls % self.refresh == 0:
+            venv = self.training_env
+            curriculum = getattr(venv, "curriculum", None)
+            postfix = {}
+            if curriculum is not None:
+                postfix["stage"] = f"{curriculum.stage_index(int(getattr(venv, 'joint_steps', 0))) + 1}/{len(curriculum)}"
+            if self._outcomes:
+                postfix["success"] = f"{np.mean(self._outcomes[-500:]):.0%}"
+                del self._outcomes[:-500]
+            self.bar.set_postfix(postfix, refresh=False)
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+        dump = getattr(self.model, "dump_logs", None)
+        if dump is not None and self.model.ep_info_buffer is not None:
+            dump()
 
 
 def format_csv_value(value: Any) -> str:

@@ -53,6 +53,16 @@ TARGET_MODES = ("per_tau_max", "greedy")
 _ROWS_PER_DRAW = 16_384
 
 
+def _has_pgm_guidance(callback: Any) -> bool:
+    """Whether ``callback`` (a callback, a list of them or a CallbackList) holds a PGMGuidance."""
+    if isinstance(callback, (list, tuple)):
+        return any(_has_pgm_guidance(c) for c in callback)
+    inner = getattr(callback, "callbacks", None)
+    if isinstance(inner, list):
+        return any(_has_pgm_guidance(c) for c in inner)
+    return type(callback).__name__ == "PGMGuidance"  # by name: the guidance package imports this module
+
+
 def _refuse_joint_env(algorithm: str, env: Any) -> None:
     """
     A guider env id or a joint env (one ``MultiDiscrete`` action per robot) is not what the algorithm learns on:
@@ -610,6 +620,12 @@ class IQN(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfIQN:
+        """
+        SB3's ``learn``; a run guided by a :class:`~sb3_guider.guidance.PGMGuidance` callback is logged to
+        TensorBoard as ``PGM-IQN_<n>`` unless ``tb_log_name`` is given (plain runs stay ``IQN_<n>``).
+        """
+        if tb_log_name == "IQN" and _has_pgm_guidance(callback):
+            tb_log_name = "PGM-IQN"
         try:
             super().learn(
                 total_timesteps=total_timesteps,

@@ -212,3 +212,28 @@ def test_the_replay_buffer_refuses_a_nonpositive_size():
 
     with pytest.raises(ValueError, match="buffer_size must be a positive integer"):
         MultiRobotReplayBuffer(-5, spaces.Box(-1, 1, (3,)), spaces.Discrete(9))
+
+
+def _scalar_tags(folder):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    return set(EventAccumulator(str(folder)).Reload().Tags()["scalars"])
+
+
+def test_train_shows_a_bar_and_a_short_run_still_writes_tensorboard_scalars(tmp_path, preset):
+    import subprocess
+    import sys
+
+    tb, pgm = tmp_path / "tb", _tiny_pgm(tmp_path / "pgm.pt")
+    common = ["train", "--env", "terrestrial", "--config", str(preset), "--stage-steps", "60", "--timesteps", "210"]
+    command = [sys.executable, "-c", "import sys; from sb3_guider.cli import main; sys.exit(main(sys.argv[1:]))"]
+    env_cmd = [*command, *common, "--tensorboard", str(tb)]
+    guided = subprocess.run([*env_cmd, "--out", str(tmp_path / "g"), "--guidance", str(pgm)], capture_output=True, text=True)
+    assert guided.returncode == 0, guided.stderr[-2000:]
+    assert "train g: 100%" in guided.stderr and "210/210" in guided.stderr  # the bar, on stderr
+    plain = subprocess.run([*env_cmd, "--out", str(tmp_path / "p"), "--no-progress"], capture_output=True, text=True)
+    assert plain.returncode == 0 and "210/210" not in plain.stderr
+    # the default --log-interval 200 is never reached in 210 slot steps: the final dump still writes the scalars
+    assert sorted(p.name for p in tb.iterdir()) == ["IQN_1", "PGM-IQN_1"]  # a guided run is told apart
+    for run in ("IQN_1", "PGM-IQN_1"):
+        assert {"train/loss", "rollout/exploration_rate"} <= _scalar_tags(tb / run)

@@ -101,3 +101,13 @@ def test_a_pgm_file_is_read_when_the_callback_is_made(tmp_path):
         PGMGuidance(tmp_path / "notes.pt")
     path = constant_pgm(4).save(tmp_path / "pgm.pt")
     assert isinstance(PGMGuidance(path)._pgm_source, PolicyGuidanceModel)
+
+
+def test_a_guided_run_has_its_own_tensorboard_name(tmp_path):
+    model = make_model()
+    model.tensorboard_log = str(tmp_path)
+    model.learn(40, callback=[PGMGuidance(constant_pgm(4))])
+    plain = make_model()
+    plain.tensorboard_log = str(tmp_path)
+    plain.learn(40)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["IQN_1", "PGM-IQN_1"]
