@@ -391,6 +391,56 @@ class BatchedWorld:
         obs[~visible] = 0.0
         return obs
 
+    # ------------------------------------------------------------------ copies
+
+    def clone(self, index: Sequence[int] | np.ndarray, record_trajectories: bool = False) -> BatchedWorld:
+        """
+        A new engine whose world ``k`` is an exact copy of this engine's world ``index[k]`` at this moment.
+
+        Copies are independent (stepping one changes nothing here) and share the configuration; they are what a
+        planner with the true simulator rolls forward (``index`` may repeat a world many times). Their scenario
+        streams are those of the source worlds at the time of the copy.
+
+        :param index: Source world of every copy, ``(n_copies,)``.
+        :param record_trajectories: Record the copies' paths from this moment on.
+        """
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        if index.size == 0:
+            raise ValueError("clone needs at least one source world")
+        if index.min() < 0 or index.max() >= self.n_worlds:
+            raise ValueError(f"clone index must lie in [0, {self.n_worlds}), got values in [{index.min()}, {index.max()}]")
+        copy = object.__new__(BatchedWorld)  # no re-seeding: the copies' streams are taken from the sources
+        for name, value in self.__dict__.items():
+            if (
+                isinstance(value, np.ndarray)
+                and value.ndim
+                and value.shape[0] == self.n_worlds
+                and name
+                not in (
+                    "_world_grid",
+                    "_robot_grid",
+                    "_not_self",
+                    "_accel_table",
+                    "_turn_table",
+                    "_rotation_table",
+                    "_energy_table",
+                    "trajectories",
+                )
+            ):
+                copy.__dict__[name] = value[index]  # fancy indexing copies
+            else:
+                copy.__dict__[name] = value
+        copy.n_worlds = int(index.size)
+        copy._world_grid = np.arange(copy.n_worlds)[:, None, None]
+        copy.scenarios = [self.scenarios[w] for w in index]
+        copy._rngs = [self._rngs[w] for w in index]
+        copy.record_trajectories = record_trajectories
+        copy.trajectories = None
+        if record_trajectories:
+            copy.trajectories = np.zeros((copy.n_worlds, self.max_steps + 1, self.n_robots), dtype=complex)
+            copy.trajectories[np.arange(copy.n_worlds), np.minimum(copy.steps, self.max_steps)] = copy.positions
+        return copy
+
     # ------------------------------------------------------------------ views
 
     def world_done(self) -> np.ndarray:

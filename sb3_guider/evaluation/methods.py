@@ -196,12 +196,21 @@ class RiskAdaptedModel:
 
     :param model: A loaded SB3 model whose policy accepts a ``risk_adapter`` (``sb3_guider.IQN``).
     :param risk_adapter: The adapter, or ``None`` for a constant level set on the policy (risk-neutral by default).
+    :param veto: A collision veto (:class:`~sb3_guider.guidance.veto.SafetyVeto`) installed as the policy's
+        ``q_value_hook``: actions it flags are taken out of the argmax.
     """
 
-    def __init__(self, model: Any, risk_adapter: RiskAdapter | None = None) -> None:
+    def __init__(self, model: Any, risk_adapter: RiskAdapter | None = None, veto: Any = None) -> None:
         self.model = model
         self.risk_adapter = risk_adapter
+        self.veto = veto
         model.policy.risk_adapter = risk_adapter
+        model.policy.q_value_hook = veto
+
+    def bind_world(self, world: Any) -> None:
+        """Hand the harness's world to a privileged veto (the simulator's); a PGM veto ignores it."""
+        if self.veto is not None:
+            self.veto.bind_world(world)
 
     def reset(self, slot_mask: np.ndarray) -> None:
         """Start new episodes in the adapter's slots."""
@@ -223,22 +232,53 @@ def _load_iqn(checkpoint: str, device: str = "cpu") -> IQN:
     return IQN.load(checkpoint, device=device)
 
 
-def make_iqn(checkpoint: str, alpha: float = 1.0, device: str = "cpu") -> RiskAdaptedModel:
-    """Factory of IQN acting on CVaR at a constant ``alpha`` (1 = risk-neutral, the paper's IQN baseline)."""
-    return RiskAdaptedModel(_load_iqn(checkpoint, device), ConstantRisk(alpha))
+def make_veto(veto: str | None, threshold: float = 0.5) -> Any:
+    """
+    The collision veto a method spec names, or ``None``.
+
+    :param veto: ``None``; ``"simulator"`` (the privileged simulator teacher's flags: the ceiling, not deployable);
+        or the path of a ``pgm.pt`` with a safety head (deployable).
+    :param threshold: Collision probability above which an action is vetoed.
+    """
+    if veto is None:
+        return None
+    from sb3_guider.guidance.veto import PGMSafetyRisk, SafetyVeto, SimulatorRisk
+
+    if veto == "simulator":
+        return SafetyVeto(SimulatorRisk(), threshold)
+    if not os.path.isfile(veto):
+        raise ValueError(f"veto must be 'simulator' or the path of a pgm.pt with a safety head; {veto!r} is neither")
+    return SafetyVeto(PGMSafetyRisk(veto), threshold)
 
 
-def make_ada_iqn(checkpoint: str, threshold: float = 10.0, device: str = "cpu") -> RiskAdaptedModel:
-    """Factory of Ada-IQN: the IQN checkpoint with the distance-scheduled CVaR level of Lin et al."""
-    return RiskAdaptedModel(_load_iqn(checkpoint, device), AdaRisk(threshold=threshold))
+def make_iqn(
+    checkpoint: str, alpha: float = 1.0, device: str = "cpu", veto: str | None = None, veto_threshold: float = 0.5
+) -> RiskAdaptedModel:
+    """Factory of IQN acting on CVaR at a constant ``alpha`` (1 = risk-neutral, the paper's IQN baseline), optionally
+    with a collision veto (:func:`make_veto`)."""
+    return RiskAdaptedModel(_load_iqn(checkpoint, device), ConstantRisk(alpha), make_veto(veto, veto_threshold))
+
+
+def make_ada_iqn(
+    checkpoint: str, threshold: float = 10.0, device: str = "cpu", veto: str | None = None, veto_threshold: float = 0.5
+) -> RiskAdaptedModel:
+    """Factory of Ada-IQN: the IQN checkpoint with the distance-scheduled CVaR level of Lin et al. (optional veto)."""
+    return RiskAdaptedModel(_load_iqn(checkpoint, device), AdaRisk(threshold=threshold), make_veto(veto, veto_threshold))
 
 
 def make_art_iqn(
-    checkpoint: str, normalize_feedback: bool = False, warmup_steps: int = 0, device: str = "cpu"
+    checkpoint: str,
+    normalize_feedback: bool = False,
+    warmup_steps: int = 0,
+    device: str = "cpu",
+    veto: str | None = None,
+    veto_threshold: float = 0.5,
 ) -> RiskAdaptedModel:
     """Factory of ART-IQN: the IQN checkpoint with the EWAF risk forecaster (faithful variant by default)."""
     return RiskAdaptedModel(
-        _load_iqn(checkpoint, device), ARTRisk(normalize_feedback=normalize_feedback, warmup_steps=warmup_steps)
+        _load_iqn(checkpoint, device),
+        ARTRisk(normalize_feedback=normalize_feedback, warmup_steps=warmup_steps),
+        make_veto(veto, veto_threshold),
     )
 
 
@@ -247,17 +287,21 @@ def make_ieqn(checkpoint: str, alpha: float = 1.0, device: str = "cpu") -> RiskA
     return RiskAdaptedModel(IEQN.load(checkpoint, device=device), ConstantRisk(alpha))
 
 
-def make_guider(checkpoint: str, program: str, device: str = "cpu") -> RiskAdaptedModel:
+def make_guider(
+    checkpoint: str, program: str, device: str = "cpu", veto: str | None = None, veto_threshold: float = 0.5
+) -> RiskAdaptedModel:
     """
     Factory of GUIDER: a PGM-guided IQN checkpoint acting with an evolved risk function.
 
     :param checkpoint: The Phase-1 (PGM-IQN) checkpoint.
     :param program: A ``risk_alpha(s)`` program file; it must pass the evolution sandbox's validation.
     :param device: Torch device.
+    :param veto: The PGM (``pgm.pt`` with a safety head) whose collision veto acts at deployment, or ``None``.
+    :param veto_threshold: Collision probability above which an action is vetoed.
     """
     from sb3_guider.evolution import load_validated  # evolution imports the evaluation package
 
-    return RiskAdaptedModel(_load_iqn(checkpoint, device), load_validated(Path(program)))
+    return RiskAdaptedModel(_load_iqn(checkpoint, device), load_validated(Path(program)), make_veto(veto, veto_threshold))
 
 
 def make_planner(world: str = "maritime") -> Any:
@@ -271,6 +315,19 @@ def make_planner(world: str = "maritime") -> Any:
     if world not in WORLD_PHYSICS:
         raise ValueError(f"unknown world {world!r}; choose one of {sorted(WORLD_PHYSICS)}")
     return PlannerTeacher(physics=WORLD_PHYSICS[world])
+
+
+def make_simulator(**config: Any) -> Any:
+    """
+    Factory of the privileged simulator teacher as a policy (:class:`~sb3_guider.guidance.SimulatorTeacher`): it
+    plans with a copy of the true world, so it is the ceiling of what its labels can teach, not a deployable method.
+    Keyword arguments are :class:`~sb3_guider.guidance.SimulatorTeacherConfig` fields.
+    """
+    from sb3_guider.guidance.simulator_teacher import SimulatorTeacher, SimulatorTeacherConfig
+
+    if "continuations" in config:
+        config["continuations"] = tuple(config["continuations"])
+    return SimulatorTeacher(SimulatorTeacherConfig(**config))
 
 
 def make_pgm(path: str) -> Any:
@@ -293,4 +350,5 @@ register_method("guider-ada", make_ada_iqn)
 register_method("guider-art", make_art_iqn)
 # the knowledge source and its distillation as policies (diagnostics, not rows of the paper's tables)
 register_method("planner", make_planner)
+register_method("simulator", make_simulator)
 register_method("pgm", make_pgm)

@@ -25,6 +25,7 @@ import time
 import warnings
 from collections.abc import Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -116,6 +117,9 @@ def run_episode(
         world.reset_worlds([0], seeds=[seed])
     else:
         raise ValueError("give a scenario seed or a scenario")
+    bind_world = getattr(method, "bind_world", None)
+    if callable(bind_world):  # a privileged method (the simulator teacher, an oracle veto) plans with the world itself
+        bind_world(world)
     if stateful:
         method.reset(np.ones(n_robots, dtype=bool))  # type: ignore[attr-defined]
     observations = world.observe()[0]
@@ -276,6 +280,19 @@ def _append(handle: Any, key: str, unit: WorkUnit, episodes: list[dict[str, Any]
 
 
 @contextlib.contextmanager
+def _explain_broken_pool(workers: int) -> Iterator[None]:
+    try:
+        yield
+    except BrokenProcessPool as error:
+        raise RuntimeError(
+            f"evaluate(workers={workers}): a worker process died (its error, if any, is printed above). Spawned "
+            "workers re-import the main module: a script without the main guard, or one that cannot be re-imported "
+            "(fed on stdin), kills them; so do a kill or running out of memory. The units finished so far are kept "
+            f"in results.jsonl when `out` is given. Fix: {_WORKERS_FIX}"
+        ) from error
+
+
+@contextlib.contextmanager
 def _single_threaded_children() -> Iterator[None]:
     # Spawned workers inherit the environment at start-up, before numpy or torch load their thread pools.
     saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
@@ -288,6 +305,26 @@ def _single_threaded_children() -> Iterator[None]:
                 os.environ.pop(name, None)
             else:
                 os.environ[name] = value
+
+
+def _unimportable_main() -> str | None:
+    """Why a spawned worker could not re-import the main module (a script fed on stdin), or ``None``."""
+    main = sys.modules.get("__main__")
+    if main is None or getattr(getattr(main, "__spec__", None), "name", None) is not None:
+        return None  # ``python -m``: re-imported by name
+    path = getattr(main, "__file__", None)
+    if path is None or os.path.isfile(path):
+        return None  # an interactive session or ``python -c`` (nothing to re-import), or a script file
+    return (
+        f"the main module is {path!r}, not a file (a script fed on stdin, `python - < script.py`), and spawned "
+        "worker processes must re-import the main module, which such a script cannot provide"
+    )
+
+
+_WORKERS_FIX = (
+    'run the script from a file, with its code under `if __name__ == "__main__":` (as for any spawned process), '
+    "or use workers=1"
+)
 
 
 def run_units(
@@ -334,8 +371,15 @@ def run_units(
                 for unit in units:
                     record(unit, *_unit_worker(unit, factories[unit.spec.name]))
         else:
+            reason = _unimportable_main()
+            if reason is not None:
+                raise RuntimeError(f"evaluate(workers={workers}) cannot start its workers: {reason}. Fix: {_WORKERS_FIX}")
             context = multiprocessing.get_context("spawn")
-            with _single_threaded_children(), ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            with (
+                _single_threaded_children(),
+                _explain_broken_pool(workers),
+                ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
+            ):
                 pending: dict[Future[tuple[str, list[dict[str, Any]]]], WorkUnit] = {
                     pool.submit(_unit_worker, unit, factories[unit.spec.name]): unit for unit in units
                 }

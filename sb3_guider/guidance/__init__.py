@@ -24,8 +24,15 @@ from sb3_guider.guidance.pgm import (
     time_inference,
     train_pgm,
     validate_pgm,
+    validate_safety,
 )
 from sb3_guider.guidance.planner import PlannerConfig, PlannerTeacher
+from sb3_guider.guidance.simulator_teacher import (
+    SimulatorTeacher,
+    SimulatorTeacherConfig,
+    WorldLabels,
+    collect_privileged_labels,
+)
 from sb3_guider.guidance.snapshots import (
     RandomPolicy,
     Snapshot,
@@ -38,6 +45,7 @@ from sb3_guider.guidance.snapshots import (
 )
 from sb3_guider.guidance.store import LabelledSet, LabelStore, label_snapshots
 from sb3_guider.guidance.teacher import COARSE_GROUPS, COARSE_NAMES, FINE_TO_COARSE, Label, LabelFailure, Teacher, action_name
+from sb3_guider.guidance.veto import CollisionRisk, PGMSafetyRisk, SafetyVeto, SimulatorRisk
 
 __all__ = [
     "BRANCH_COARSE",
@@ -46,6 +54,7 @@ __all__ = [
     "COARSE_GROUPS",
     "COARSE_NAMES",
     "FINE_TO_COARSE",
+    "CollisionRisk",
     "LLMConfig",
     "LLMTeacher",
     "Label",
@@ -56,17 +65,24 @@ __all__ = [
     "PGMConfig",
     "PGMGuidance",
     "PGMPolicy",
+    "PGMSafetyRisk",
     "PlannerConfig",
     "PlannerTeacher",
     "PolicyGuidanceModel",
     "PromptTemplate",
     "RandomPolicy",
+    "SafetyVeto",
+    "SimulatorRisk",
+    "SimulatorTeacher",
+    "SimulatorTeacherConfig",
     "Snapshot",
     "Teacher",
     "TrainConfig",
     "UncertaintyTrigger",
+    "WorldLabels",
     "action_name",
     "coarse_broadcast",
+    "collect_privileged_labels",
     "collect_snapshots",
     "drive_fleet",
     "dual_confidence_gate",
@@ -83,4 +99,5 @@ __all__ = [
     "time_inference",
     "train_pgm",
     "validate_pgm",
+    "validate_safety",
 ]

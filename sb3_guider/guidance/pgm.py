@@ -51,6 +51,11 @@ class PGMConfig:
     :param speed_scale: m/s per unit of the velocity features.
     :param coarse_weight: Weight of the coarse-head loss.
     :param min_weight: Floor ``w_min`` of the per-label confidence weights.
+    :param safety_head: Add the safety head: per-action probability that the action leads to an unavoidable
+        collision (trained on the :class:`~sb3_guider.guidance.SimulatorTeacher`'s ``doomed`` labels; it drives the
+        collision veto). PGM files written before it existed load without one.
+    :param safety_weight: Weight of the safety head's binary cross-entropy in the loss.
+    :param safety_pos_weight: Weight of the positive (colliding) labels in that cross-entropy: they are rare.
 
     Default size: on 12k PlannerTeacher labels (Maritime, IAPF snapshots, 20 epochs, held-out 20 %), d_model 32 with one
     layer matched d_model 64 with two (ungated fine accuracy 0.851 vs 0.851, coarse 0.895 vs 0.900) at 0.18 ms instead
@@ -70,6 +75,9 @@ class PGMConfig:
     speed_scale: float = 2.0
     coarse_weight: float = 1.0
     min_weight: float = 0.05
+    safety_head: bool = False
+    safety_weight: float = 1.0
+    safety_pos_weight: float = 1.0
 
     @property
     def obs_size(self) -> int:
@@ -183,6 +191,12 @@ class PolicyGuidanceModel(nn.Module):
         self.norm = nn.LayerNorm(cfg.d_model)
         self.fine_head = nn.Linear(cfg.d_model, N_FINE)
         self.coarse_head = nn.Linear(cfg.d_model, N_COARSE)
+        # collision is a sharper function of the geometry than a preference: one hidden layer of its own
+        self.safety_head = (
+            nn.Sequential(nn.Linear(cfg.d_model, cfg.d_ff), nn.GELU(approximate="tanh"), nn.Linear(cfg.d_ff, N_FINE))
+            if cfg.safety_head
+            else None
+        )
         self.register_buffer("token_index", th.as_tensor(index), persistent=False)  # (T, F)
         self.register_buffer("token_type", th.as_tensor(types), persistent=False)  # (T,)
         self.register_buffer("feature_scale", th.as_tensor(_feature_scale(cfg)), persistent=False)  # (obs_size,)
@@ -218,10 +232,29 @@ class PolicyGuidanceModel(nn.Module):
 
     def forward(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
-        Logits of both heads.
+        Logits of the fine and coarse heads.
 
         :param obs: ``(B, obs_size)``.
         :return: ``fine_logits (B, 9)``, ``coarse_logits (B, 3)``.
+        """
+        h = self.encode(obs)
+        return self.fine_head(h), self.coarse_head(h)
+
+    def safety_logits(self, obs: th.Tensor) -> th.Tensor:
+        """
+        Logits of the safety head, ``(B, 9)``: per action, the log-odds of an unavoidable collision.
+
+        :raises ValueError: the model has no safety head.
+        """
+        if self.safety_head is None:
+            raise ValueError("this PGM has no safety head (PGMConfig(safety_head=True) adds one)")
+        return self.safety_head(self.encode(obs))
+
+    def encode(self, obs: th.Tensor) -> th.Tensor:
+        """
+        The self token after the encoder, ``(B, d_model)``: what every head reads.
+
+        :param obs: ``(B, obs_size)``.
         """
         x, padding = self.tokenize(obs)
         # the self token is never padded, so no attention row is fully masked (no NaN)
@@ -229,8 +262,7 @@ class PolicyGuidanceModel(nn.Module):
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             x = block(x, mask_bias, self_only=i == last)
-        h = self.norm(x[:, 0])  # (B, d): the self token has read the scene
-        return self.fine_head(h), self.coarse_head(h)
+        return self.norm(x[:, 0])  # (B, d): the self token has read the scene
 
     @th.no_grad()
     def probabilities(self, obs: np.ndarray | th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -238,6 +270,12 @@ class PolicyGuidanceModel(nn.Module):
         x = th.as_tensor(obs, dtype=th.float32).reshape(-1, self.config.obs_size)
         fine, coarse = self(x)
         return fine.softmax(-1), coarse.softmax(-1)
+
+    @th.no_grad()
+    def collision_probability(self, obs: np.ndarray | th.Tensor) -> th.Tensor:
+        """``(B, 9)`` safety-head probabilities for ``(B, obs_size)`` observations."""
+        x = th.as_tensor(obs, dtype=th.float32).reshape(-1, self.config.obs_size)
+        return th.sigmoid(self.safety_logits(x))
 
     def guidance(
         self, obs: np.ndarray | th.Tensor, tau_fine: float | None = None, tau_coarse: float | None = None
@@ -334,23 +372,35 @@ def pgm_loss(
     actions: th.Tensor,
     confidences: th.Tensor,
     coarse_confidences: th.Tensor | None = None,
+    doomed: th.Tensor | None = None,
 ) -> th.Tensor:
     """
-    The confidence-weighted two-head loss (see the module docstring for the exact weighting).
+    The confidence-weighted two-head loss (see the module docstring for the exact weighting), plus the safety head's
+    binary cross-entropy where ``doomed`` labels are given.
 
     :param model: The PGM.
     :param obs: ``(B, obs_size)``.
     :param actions: ``(B,)`` teacher fine actions.
     :param confidences: ``(B,)`` teacher confidences ``c``.
     :param coarse_confidences: ``(B,)`` lateral-class confidences ``c_lat`` (default ``c``).
+    :param doomed: ``(B, 9)`` in ``[0, 1]``: per action, whether (or the share of rollouts in which) it leads to an
+        unavoidable collision; needs a safety head.
     """
     cfg = model.config
-    fine_logits, coarse_logits = model(obs)
+    h = model.encode(obs)  # (B, d)
+    fine_logits, coarse_logits = model.fine_head(h), model.coarse_head(h)
     w_f = confidences.clamp(min=cfg.min_weight)  # (B,)
     w_c = (confidences if coarse_confidences is None else coarse_confidences).clamp(min=cfg.min_weight)
     ce_f = F.cross_entropy(fine_logits, actions, reduction="none")  # (B,)
     ce_c = F.cross_entropy(coarse_logits, model.fine_to_coarse[actions], reduction="none")
-    return (w_f * ce_f + cfg.coarse_weight * w_c * ce_c).sum() / w_f.sum()
+    loss = (w_f * ce_f + cfg.coarse_weight * w_c * ce_c).sum() / w_f.sum()
+    if doomed is not None:
+        if model.safety_head is None:
+            raise ValueError("doomed labels given to a PGM without a safety head (PGMConfig(safety_head=True))")
+        pos_weight = th.full((N_FINE,), cfg.safety_pos_weight, dtype=h.dtype)
+        bce = F.binary_cross_entropy_with_logits(model.safety_head(h), doomed, pos_weight=pos_weight)  # mean of (B, 9)
+        loss = loss + cfg.safety_weight * bce
+    return loss
 
 
 @dataclass(frozen=True)
@@ -388,6 +438,7 @@ def train_pgm(
     config: PGMConfig | None = None,
     train: TrainConfig | None = None,
     progress: bool = False,
+    doomed: np.ndarray | None = None,
 ) -> TrainResult:
     """
     Train a PGM on labelled snapshots.
@@ -399,19 +450,29 @@ def train_pgm(
     :param config: Model config.
     :param train: Training settings.
     :param progress: Show a tqdm bar over epochs.
+    :param doomed: ``(n, 9)`` safety labels (:class:`~sb3_guider.guidance.SimulatorTeacher`); trains the safety
+        head, which ``config`` must have.
     """
     train = train if train is not None else TrainConfig()
+    if doomed is not None and not (config is not None and config.safety_head):
+        raise ValueError("doomed labels need a PGM with a safety head: pass config=PGMConfig(safety_head=True)")
     th.manual_seed(train.seed)
     model = PolicyGuidanceModel(config)
     x = th.as_tensor(obs, dtype=th.float32)
     y = th.as_tensor(actions, dtype=th.int64)
     c = th.ones(len(y)) if confidences is None else th.as_tensor(confidences, dtype=th.float32)
     cc = c if coarse_confidences is None else th.as_tensor(coarse_confidences, dtype=th.float32)
+    d = None if doomed is None else th.as_tensor(doomed, dtype=th.float32).reshape(len(y), N_FINE)
     opt = th.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=train.weight_decay)
     steps_per_epoch = max(1, math.ceil(len(y) / train.batch_size))
-    sched = th.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=train.lr, total_steps=train.epochs * steps_per_epoch, pct_start=0.1, final_div_factor=20.0
-    )
+    total_steps = train.epochs * steps_per_epoch
+    sched: Any
+    if total_steps >= 20:
+        sched = th.optim.lr_scheduler.OneCycleLR(
+            opt, max_lr=train.lr, total_steps=total_steps, pct_start=0.1, final_div_factor=20.0
+        )
+    else:  # OneCycleLR needs a warm-up and a decay phase of at least one step each (it divides by their lengths)
+        sched = th.optim.lr_scheduler.ConstantLR(opt, factor=1.0, total_iters=0)
     gen = th.Generator().manual_seed(train.seed)
     result = TrainResult(model)
     epochs: Any = range(train.epochs)
@@ -425,7 +486,7 @@ def train_pgm(
         total = 0.0
         for start in range(0, len(y), train.batch_size):
             idx = perm[start : start + train.batch_size]
-            loss = pgm_loss(model, x[idx], y[idx], c[idx], cc[idx])
+            loss = pgm_loss(model, x[idx], y[idx], c[idx], cc[idx], None if d is None else d[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -509,6 +570,52 @@ def validate_pgm(
     }
 
 
+def _auc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve (Mann-Whitney U, ties counted half); NaN without both classes."""
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(score, kind="stable")
+    ranks = np.empty(len(score))
+    sorted_scores = score[order]
+    # average ranks over ties
+    _, first, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
+    average = first + (counts - 1) / 2.0 + 1.0
+    ranks[order] = np.repeat(average, counts)
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+def validate_safety(
+    model: PolicyGuidanceModel, obs: np.ndarray, doomed: np.ndarray, threshold: float = 0.5, n_bins: int = 10
+) -> dict[str, Any]:
+    """
+    Calibration and ranking of the safety head on held-out labels, over all (state, action) pairs.
+
+    :param model: A PGM with a safety head.
+    :param obs: ``(n, obs_size)`` held-out observations.
+    :param doomed: ``(n, 9)`` their labels (1 = the action leads to an unavoidable collision).
+    :param threshold: Veto threshold at which precision and recall are reported.
+    :param n_bins: Bins of the reliability diagram.
+    :return: ``brier``, ``auc``, ``positive_rate``, ``precision``/``recall`` at ``threshold``, the share of states
+        with at least one flagged action, and the reliability diagram (``reliability_safety``).
+    """
+    p = model.collision_probability(obs).numpy().reshape(-1)
+    y = np.asarray(doomed, dtype=np.float64).reshape(-1) >= 0.5
+    flagged = p > threshold
+    true_pos = int((flagged & y).sum())
+    return {
+        "n_states": len(obs),
+        "threshold": threshold,
+        "positive_rate": float(y.mean()) if y.size else float("nan"),
+        "brier": float(np.mean((p - y) ** 2)) if y.size else float("nan"),
+        "auc": _auc(p, y),
+        "precision": float(true_pos / flagged.sum()) if flagged.any() else float("nan"),
+        "recall": float(true_pos / y.sum()) if y.any() else float("nan"),
+        "flagged_state_share": float(flagged.reshape(-1, N_FINE).any(axis=1).mean()) if y.size else float("nan"),
+        "reliability_safety": _reliability(p, y.astype(float), n_bins),
+    }
+
+
 def plot_reliability(report: dict[str, Any], path: str | Path) -> Path:
     """Draw the fine and coarse reliability diagrams of a :func:`validate_pgm` report to an image file."""
     import matplotlib
@@ -516,16 +623,21 @@ def plot_reliability(report: dict[str, Any], path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(8, 4))
-    for ax, key, title in zip(axes, ("reliability_fine", "reliability_coarse"), ("fine head", "coarse head"), strict=True):
-        rel = report[key]
+    panels = [("reliability_fine", "fine head"), ("reliability_coarse", "coarse head")]
+    if "reliability_safety" in report.get("safety", {}):
+        panels.append(("safety", "safety head"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 4))
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        rel = report["safety"]["reliability_safety"] if key == "safety" else report[key]
         edges = np.asarray(rel["edges"])
         centers = (edges[:-1] + edges[1:]) / 2
         counts = np.asarray(rel["counts"])
         acc = np.where(counts > 0, rel["accuracy"], np.nan)
         ax.bar(centers, acc, width=edges[1] - edges[0], edgecolor="k", alpha=0.7, label="accuracy")
         ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect calibration")
-        ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="max probability", ylabel="accuracy", title=f"{title} (ECE {rel['ece']:.3f})")
+        ax.set(xlim=(0, 1), ylim=(0, 1), title=f"{title} (ECE {rel['ece']:.3f})",
+               xlabel="predicted collision probability" if key == "safety" else "max probability",
+               ylabel="observed collision share" if key == "safety" else "accuracy")  # fmt: skip
         ax.legend(loc="upper left")
     fig.tight_layout()
     path = Path(path)
@@ -591,6 +703,16 @@ class NumpyPGM:
         self.norm_w, self.norm_b = sd["norm.weight"], sd["norm.bias"]
         self.fine_w, self.fine_b = sd["fine_head.weight"].T.copy(), sd["fine_head.bias"]
         self.coarse_w, self.coarse_b = sd["coarse_head.weight"].T.copy(), sd["coarse_head.bias"]
+        self.safety = (
+            (
+                sd["safety_head.0.weight"].T.copy(),
+                sd["safety_head.0.bias"],
+                sd["safety_head.2.weight"].T.copy(),
+                sd["safety_head.2.bias"],
+            )
+            if model.safety_head is not None
+            else None
+        )
         for block in self.blocks:  # pre-transpose the linear layers: x @ W.T -> x @ Wt
             for name in ("qkv", "proj", "fc1", "fc2"):
                 block[f"{name}.weight"] = block[f"{name}.weight"].T.copy()
@@ -619,6 +741,24 @@ class NumpyPGM:
 
     def probabilities(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``p_fine (B, 9)``, ``p_coarse (B, 3)`` for ``(B, obs_size)`` observations."""
+        h = self.encode(obs)
+        fine, coarse = h @ self.fine_w + self.fine_b, h @ self.coarse_w + self.coarse_b
+        fine = np.exp(fine - fine.max(-1, keepdims=True))
+        coarse = np.exp(coarse - coarse.max(-1, keepdims=True))
+        return fine / fine.sum(-1, keepdims=True), coarse / coarse.sum(-1, keepdims=True)
+
+    def collision_probability(self, obs: np.ndarray) -> np.ndarray:
+        """``(B, 9)`` safety-head probabilities (the model must have a safety head)."""
+        if self.safety is None:
+            raise ValueError("this PGM has no safety head (PGMConfig(safety_head=True) adds one)")
+        w1, b1, w2, b2 = self.safety
+        f = self.encode(obs) @ w1 + b1
+        f = 0.5 * f * (1.0 + np.tanh(np.float32(math.sqrt(2.0 / math.pi)) * (f + np.float32(0.044715) * f * f * f)))
+        logits = f @ w2 + b2
+        return 1.0 / (1.0 + np.exp(-logits))
+
+    def encode(self, obs: np.ndarray) -> np.ndarray:
+        """The normalised self token after the encoder, ``(B, d_model)``."""
         obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.config.obs_size)
         b = obs.shape[0]
         dist = np.sqrt(obs[:, 0:1] ** 2 + obs[:, 1:2] ** 2)  # (B, 1)
@@ -634,11 +774,7 @@ class NumpyPGM:
         last = len(self.blocks) - 1
         for i, p in enumerate(self.blocks):
             x = self._block(x, bias, p, i == last)
-        h = self._ln(x[:, 0], self.norm_w, self.norm_b)  # (B, d)
-        fine, coarse = h @ self.fine_w + self.fine_b, h @ self.coarse_w + self.coarse_b
-        fine = np.exp(fine - fine.max(-1, keepdims=True))
-        coarse = np.exp(coarse - coarse.max(-1, keepdims=True))
-        return fine / fine.sum(-1, keepdims=True), coarse / coarse.sum(-1, keepdims=True)
+        return self._ln(x[:, 0], self.norm_w, self.norm_b)  # (B, d)
 
     def guidance(
         self, obs: np.ndarray, tau_fine: float | None = None, tau_coarse: float | None = None

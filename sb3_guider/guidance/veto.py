@@ -1,0 +1,136 @@
+"""A collision veto on the acting values: actions predicted to collide are taken out of the argmax.
+
+The knowledge that helps most in these worlds is "this action collides", not "this is the best action": a veto that
+overrides a few per cent of the decisions lowers collisions far more than replacing actions by a teacher's choice.
+:class:`SafetyVeto` is a ``q_value_hook`` of :class:`~sb3_guider.iqn.policies.IQNPolicy`: for every sample it
+marks the actions whose collision probability exceeds ``threshold`` and sets their values to ``-inf``, so the
+policy takes its own best action among the safe ones (the "best action under the risk threshold"). Where every
+action is flagged, only the least risky ones stay (a tie keeps the agent's own choice among them).
+
+Sources of the collision probability (:class:`CollisionRisk`):
+
+- :class:`PGMSafetyRisk`: the PGM's safety head on the 39-D observation (deployable: no simulator, no LLM);
+- :class:`SimulatorRisk`: the privileged :class:`~sb3_guider.guidance.simulator_teacher.SimulatorTeacher`'s
+  ``doomed`` flags, from the true world (the ceiling of what a distilled safety head can give; needs the harness to
+  bind the world).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch as th
+
+from guider_envs import BatchedWorld
+
+
+class CollisionRisk(Protocol):
+    """Per-action collision probability of a batch of observations."""
+
+    def collision_probability(self, observation: np.ndarray) -> np.ndarray:
+        """``(n, 9)`` in ``[0, 1]`` for ``(n, 39)`` observations."""
+        ...
+
+
+class PGMSafetyRisk:
+    """
+    The safety head of a Policy Guidance Model (numpy inference, one thread, batched over the robots).
+
+    :param pgm: A ``pgm.pt`` path or a :class:`~sb3_guider.guidance.pgm.PolicyGuidanceModel` with a safety head.
+    :raises ValueError: the PGM has no safety head (it was distilled without risk labels).
+    """
+
+    def __init__(self, pgm: Any) -> None:
+        from sb3_guider.guidance.pgm import NumpyPGM, PolicyGuidanceModel
+
+        model = PolicyGuidanceModel.load(pgm) if isinstance(pgm, (str, Path)) else pgm
+        if not getattr(model.config, "safety_head", False):
+            where = f" {pgm}" if isinstance(pgm, (str, Path)) else ""
+            raise ValueError(
+                f"the PGM{where} has no safety head, so it cannot drive a collision veto; distil one with risk labels "
+                "(guider distill --teacher simulator)"
+            )
+        self.model = NumpyPGM(model)
+
+    def collision_probability(self, observation: np.ndarray) -> np.ndarray:
+        """``(n, 9)`` predicted probability that the action leads to an unavoidable collision."""
+        return self.model.collision_probability(np.asarray(observation, dtype=np.float32).reshape(-1, 39))
+
+
+class SimulatorRisk:
+    """
+    The simulator teacher's ``doomed`` flags of the world the harness binds (privileged; for measuring the ceiling).
+
+    :param config: :class:`~sb3_guider.guidance.simulator_teacher.SimulatorTeacherConfig` keyword arguments.
+    """
+
+    def __init__(self, **config: Any) -> None:
+        from sb3_guider.guidance.simulator_teacher import SimulatorTeacher, SimulatorTeacherConfig
+
+        self.teacher = SimulatorTeacher(SimulatorTeacherConfig(**config))
+        self.world: BatchedWorld | None = None
+
+    def bind_world(self, world: BatchedWorld) -> None:
+        """The one-world engine whose robots the observations belong to (in robot order)."""
+        self.world = world
+
+    def collision_probability(self, observation: np.ndarray) -> np.ndarray:
+        """``(n_robots, 9)`` doomed flags of every robot of the bound world (rows in robot order)."""
+        if self.world is None:
+            raise RuntimeError("SimulatorRisk needs the world: the evaluation harness binds it (bind_world)")
+        labels = self.teacher.evaluate(self.world)
+        doomed = labels.doomed[0]
+        if len(observation) != doomed.shape[0]:
+            raise ValueError(
+                f"SimulatorRisk got {len(observation)} observations for a world of {doomed.shape[0]} robots: "
+                "it needs every robot's row in robot order (a stateful method)"
+            )
+        return doomed
+
+
+class SafetyVeto:
+    """
+    ``q_value_hook`` that removes actions predicted to collide from the argmax.
+
+    :param risk: Source of the per-action collision probability.
+    :param threshold: An action is vetoed when its probability exceeds this value, in ``(0, 1)``.
+    """
+
+    def __init__(self, risk: CollisionRisk, threshold: float = 0.5) -> None:
+        if not 0.0 < float(threshold) < 1.0:
+            raise ValueError(f"veto threshold must be in (0, 1), got {threshold!r}")
+        self.risk = risk
+        self.threshold = float(threshold)
+        self.decisions = 0
+        self.overrides = 0
+        self.last_probability: np.ndarray | None = None
+
+    def bind_world(self, world: BatchedWorld) -> None:
+        """Pass the harness's world on to a privileged risk source."""
+        bind = getattr(self.risk, "bind_world", None)
+        if callable(bind):
+            bind(world)
+
+    def allowed(self, probability: np.ndarray) -> np.ndarray:
+        """``(n, 9)`` actions left after the veto: those under the threshold, else the least risky ones."""
+        safe = probability <= self.threshold
+        least = probability <= probability.min(axis=1, keepdims=True)
+        return np.where(safe.any(axis=1, keepdims=True), safe, least)
+
+    def __call__(self, obs: th.Tensor, q_values: th.Tensor) -> th.Tensor:
+        """Values with the vetoed actions at ``-inf``; ``obs (n, 39)``, ``q_values (n, 9)``."""
+        observation = obs.detach().cpu().numpy() if isinstance(obs, th.Tensor) else np.asarray(obs)
+        probability = np.asarray(self.risk.collision_probability(observation), dtype=np.float64)  # (n, 9)
+        self.last_probability = probability
+        allowed = th.as_tensor(self.allowed(probability), device=q_values.device)
+        vetoed = q_values.masked_fill(~allowed, -th.inf)
+        self.decisions += int(q_values.shape[0])
+        self.overrides += int((vetoed.argmax(dim=1) != q_values.argmax(dim=1)).sum())
+        return vetoed
+
+    @property
+    def override_rate(self) -> float:
+        """Share of the decisions so far whose action the veto changed."""
+        return self.overrides / self.decisions if self.decisions else 0.0
