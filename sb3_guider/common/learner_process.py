@@ -16,6 +16,12 @@ network, optimizer, replay buffer) and overlaps them with the collection in the 
 - ``save()``, ``learn()``'s end and :meth:`sync` bring the whole state back (online and target networks, optimizer,
   update count), so checkpoints and ``model.save`` hold exactly what one process would have.
 
+The learner is a *spawned* process, so (as for SubprocVecEnv) the script that calls ``learn()`` needs the
+``if __name__ == "__main__":`` guard: the child re-imports the main module, and without the guard it runs the
+training again and dies in Python's bootstrapping check. The main process then raises at once, with that fix, as
+soon as the child is gone (it watches the process's sentinel along with the pipe; the model travels through shared
+memory, not through the process's start-up pipe, which would block on a child that died before reading it).
+
 Runs are reproducible from a seed: the learner samples with its own generators, seeded from the model's seed and
 ``num_timesteps`` when it starts; the main process's generators serve acting only. The learner keeps its own copy of
 the replay buffer, so the buffer's memory counts twice.
@@ -26,7 +32,7 @@ from __future__ import annotations
 import io
 import multiprocessing as mp
 import traceback
-from multiprocessing.connection import Connection
+from multiprocessing.connection import Connection, wait
 from multiprocessing.shared_memory import SharedMemory
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -117,6 +123,12 @@ class LearnerProcess:
 
         model_bytes = io.BytesIO()
         model.save(model_bytes)  # without the replay buffer, which goes over as rows
+        # Through shared memory: start() writes its arguments into a pipe that a child dying in its bootstrapping
+        # (no main guard) never reads, and a write over the pipe's 64 KiB would then block start() for ever.
+        size = len(model_bytes.getbuffer())
+        memory = SharedMemory(create=True, size=max(size, 1))
+        memory.buf[:size] = model_bytes.getbuffer()  # type: ignore[index]  # (typeshed: buf may be None)
+        self._model_memory: SharedMemory | None = memory
         seed = None
         if model.seed is not None:
             seed = int(np.random.SeedSequence([model.seed, model.num_timesteps]).generate_state(1)[0])
@@ -124,7 +136,7 @@ class LearnerProcess:
         self._connection, child_connection = context.Pipe()
         self._process = context.Process(
             target=_learner_main,
-            args=(child_connection, type(model), model_bytes.getvalue(), str(model.device), self._shared.name),
+            args=(child_connection, type(model), (memory.name, size), str(model.device), self._shared.name),
             kwargs={"seed": seed, "n_threads": n_threads},
             name="sb3_guider-learner",
             daemon=True,
@@ -136,14 +148,38 @@ class LearnerProcess:
         except BaseException:
             self.close()
             raise
+        self._free_model_memory()
+
+    def _free_model_memory(self) -> None:
+        if self._model_memory is not None:
+            self._model_memory.close()
+            self._model_memory.unlink()
+            self._model_memory = None
+
+    def _exited(self, expected: str) -> NoReturn:
+        self._process.join(EXIT_TIMEOUT_S)  # reap it, for its exit code
+        reason = f"the learner process exited (exit code {self._process.exitcode})"
+        if expected == "ready":
+            reason += (
+                " before it started. The usual cause: the script that calls learn() has no "
+                '`if __name__ == "__main__":` guard, so the spawned learner process re-imports it, runs the training '
+                "again and dies in Python's bootstrapping check (its error is printed above). Put the code that "
+                'trains under `if __name__ == "__main__":`, as for SubprocVecEnv (or use learner_process=False)'
+            )
+        self._fail(reason)
 
     def _receive(self, expected: str, timeout: float) -> tuple[Any, ...]:
         try:
-            if not self._connection.poll(timeout):
+            # The pipe or the process's sentinel: a child that dies without a word (or before it got its end of
+            # the pipe) is noticed at once, not after the timeout
+            ready = wait([self._connection, self._process.sentinel], timeout)
+            if not ready:
                 self._fail(f"the learner process did not answer within {timeout:.0f} s (waiting for {expected!r})")
+            if self._connection not in ready and not self._connection.poll():
+                self._exited(expected)
             message = self._connection.recv()
         except (EOFError, OSError):
-            self._fail(f"the learner process exited (exit code {self._process.exitcode})")
+            self._exited(expected)
         if message[0] == "error":
             self._fail(f"the learner process failed:\n{message[1]}")
         if message[0] != expected:
@@ -225,6 +261,7 @@ class LearnerProcess:
                 self._process.terminate()
                 self._process.join(EXIT_TIMEOUT_S)
         self._connection.close()
+        self._free_model_memory()
         del self._slots  # the tensor holds the shared buffer's memory
         self._shared.close()
         self._shared.unlink()
@@ -306,7 +343,7 @@ class _FlatParameters:
 def _learner_main(
     connection: Connection,
     algorithm_class: type[IQN],
-    model_bytes: bytes,
+    model_memory: tuple[str, int],
     device: str,
     shared_name: str,
     seed: int | None = None,
@@ -319,6 +356,11 @@ def _learner_main(
         th.set_num_threads(n_threads)
         if seed is not None:
             set_random_seed(seed)
+        memory = SharedMemory(name=model_memory[0])
+        try:
+            model_bytes = bytes(memory.buf[: model_memory[1]])  # type: ignore[index]
+        finally:
+            memory.close()
         model = algorithm_class.load(io.BytesIO(model_bytes), device=device)
         model.learner_process = False  # the replica trains itself
         model.set_logger(Logger(folder=None, output_formats=[]))

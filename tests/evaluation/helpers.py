@@ -58,3 +58,10 @@ def counting_iapf(**kwargs):
 def noted_iapf(notes: str, **kwargs):
     """IAPF with a file argument (stands for a checkpoint: the resume key must follow its content)."""
     return counting_iapf(**kwargs)
+
+
+def dying_method(**kwargs):
+    """Kills the worker process that builds it (stands for a worker killed or out of memory)."""
+    import os
+
+    os._exit(3)

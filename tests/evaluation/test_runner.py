@@ -148,3 +148,29 @@ def test_results_file_lines_name_their_unit(tmp_path):
     entries = [json.loads(line) for line in (tmp_path / RESULTS_FILE).read_text().splitlines()]
     assert [e["condition"] for e in entries] == ["robots=2", "robots=3"]
     assert all(e["method"]["name"] == "iapf" and len(e["episodes"]) == 1 for e in entries)
+
+
+def test_a_dying_worker_is_explained():
+    register_method("dying", helpers.dying_method, overwrite=True)
+    with pytest.raises(RuntimeError, match=r"a worker process died.*or use workers=1") as caught:
+        evaluate(["dying"], tiny_protocol(), workers=2, chunk_size=1, progress=False)
+    assert type(caught.value).__name__ == "RuntimeError"  # not the bare BrokenProcessPool
+
+
+def test_workers_from_a_script_on_stdin_fail_with_the_reason(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = (
+        "from sb3_guider.evaluation import evaluate\n"
+        "from tests.evaluation.helpers import tiny_protocol\n"
+        "evaluate(['iapf'], tiny_protocol(), workers=2, chunk_size=1, progress=False)\n"
+        "print('EVALUATED')\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    result = subprocess.run([sys.executable, "-"], input=script, cwd=root, capture_output=True, text=True, timeout=300)
+    assert result.returncode != 0 and "EVALUATED" not in result.stdout
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("RuntimeError: evaluate(workers=2) cannot start its workers: the main module is '<stdin>'")
+    assert "re-import the main module" in last and "workers=1" in last

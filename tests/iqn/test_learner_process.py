@@ -135,3 +135,32 @@ def test_a_failure_in_the_learner_is_raised_in_learn():
     with pytest.raises(RuntimeError, match="boom in the learner"):
         model.learn(600)
     assert model._learner is None
+
+
+NO_MAIN_GUARD = """
+from sb3_guider.iqn import IQN
+
+# A network of ~1 MB: its pickle is far over a pipe's 64 KiB, which once blocked the start for ever
+model = IQN("MlpPolicy", "CartPole-v1", learning_starts=50, train_freq=4, learner_process=True,
+            policy_kwargs=dict(torso_arch=[512], net_arch=[512]), seed=0, device="cpu")
+model.learn(100)
+print("LEARNED")
+"""
+
+
+def test_a_script_without_the_main_guard_fails_at_once_with_the_fix(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "no_guard.py"
+    script.write_text(NO_MAIN_GUARD)
+    try:
+        # The limit is far under the learner's 300 s start timeout: a failure has to come from the child's death
+        result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=200)
+    except subprocess.TimeoutExpired as error:
+        pytest.fail(f"the parent still waited after 200 s: {error.stderr!r}")
+    assert result.returncode != 0 and "LEARNED" not in result.stdout
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("RuntimeError: the learner process exited (exit code 1) before it started")
+    assert 'if __name__ == "__main__":' in last
+    assert "bootstrapping phase" in result.stderr  # Python's own error, from the child
