@@ -18,7 +18,7 @@ from matplotlib.figure import Figure
 
 from sb3_guider.evaluation.methods import MethodSpec
 from sb3_guider.evaluation.metrics import HIGHER_IS_BETTER, METRICS, PERCENT_METRICS, Summary
-from sb3_guider.evaluation.paper import FIG8_METHODS, TABLE3_METHODS
+from sb3_guider.evaluation.paper import FIG8_METHODS
 from sb3_guider.evaluation.protocol import Protocol
 from sb3_guider.evaluation.results import EvaluationResults
 from sb3_guider.evaluation.runner import make_world, run_episode
@@ -59,11 +59,20 @@ def format_summary(metric: str, summary: Summary) -> str:
 
 
 def _ranks(metric: str, summaries: Sequence[Summary]) -> list[int]:
-    # Rank on the displayed (rounded) means, so methods that look tied get the same mark; 0 best, 1 second, 2 other.
+    """
+    0 best, 1 second, 2 unmarked. Ranked on the displayed (rounded) means, so methods that look tied share a mark.
+    A mark must single something out: no best when every method ties, and no second when the methods after the
+    best all tie (``80 %, 0 %, 0 %``: the two 0 % are the worst, not "second best").
+    """
     digits = _DECIMALS[metric]
     shown = [round(_scaled(metric, s.mean), digits) if s.n and math.isfinite(s.mean) else None for s in summaries]
     distinct = sorted({v for v in shown if v is not None}, reverse=HIGHER_IS_BETTER[metric])
-    return [2 if v is None else min(distinct.index(v), 2) for v in shown]
+    ranks = [2 if v is None else min(distinct.index(v), 2) for v in shown]
+    if len(distinct) == 1 and shown.count(distinct[0]) > 1:
+        return [2] * len(shown)  # all tied: nothing stands out
+    if len(distinct) == 2 and shown.count(distinct[1]) > 1:
+        ranks = [2 if r == 1 else r for r in ranks]  # the rest all tie: they are the worst, not second
+    return ranks
 
 
 def markdown_table(results: EvaluationResults, condition: str | None = None, metrics: Sequence[str] = METRICS) -> str:
@@ -198,23 +207,39 @@ def plot_metrics_vs_robots(
     fig = Figure(figsize=(4.2 * len(metrics), 3.6), dpi=120, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(metrics), squeeze=False)[0]
+    robots = [c.robots for c in conditions]
     for ax, metric in zip(axes, metrics, strict=True):
         scale = 100.0 if metric in PERCENT_METRICS else 1.0
-        for label in labels:
+        missing = []
+        for index, label in enumerate(labels):
             summaries = [results.summary(label, c.name)[metric] for c in conditions]
+            finite = [(x, s) for x, s in zip(robots, summaries, strict=True) if s.n and math.isfinite(s.mean)]
+            if not finite:  # e.g. ACT of a method none of whose robots arrived: no point to draw
+                missing.append(label)
+                continue
             ax.errorbar(
-                [c.robots for c in conditions],
-                [scale * s.mean for s in summaries],
-                yerr=[scale * s.sd if s.n > 1 else 0.0 for s in summaries],
+                [x for x, _ in finite],
+                [scale * s.mean for _, s in finite],
+                yerr=[scale * s.sd if s.n > 1 and math.isfinite(s.sd) else 0.0 for _, s in finite],
                 marker="o",
                 capsize=3,
                 label=label,
+                color=f"C{index % 10}",  # one colour per method in every panel, drawn or not
             )
-        ax.set_xticks(sorted({c.robots for c in conditions}))
+        if missing:
+            what = "no robot arrived" if metric in ("act", "ec", "path") else "no value"
+            ax.text(0.02, 0.02, f"{what}: {', '.join(missing)}", transform=ax.transAxes, fontsize=7, va="bottom")
+        if len(missing) == len(labels):
+            ax.set_yticks([])
+        ax.set_xticks(sorted(set(robots)))
+        ax.set_xlim(min(robots) - 0.5, max(robots) + 0.5)
         ax.set_xlabel("number of robots")
         ax.set_ylabel(HEADERS[metric].split(" ")[0] + (" (%)" if metric in PERCENT_METRICS else ""))
         ax.grid(alpha=0.3)
-    axes[0].legend()
+    handles = [(ax, ax.get_legend_handles_labels()[0]) for ax in axes]
+    ax, found = max(handles, key=lambda pair: len(pair[1]))
+    if found:
+        ax.legend(fontsize=8)
     fig.suptitle(title or f"{results.protocol.name} ({results.protocol.world})")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -267,14 +292,30 @@ def plot_trajectories(
     return path
 
 
+#: The order of the methods in the figures (the paper's: baselines, RL methods, ablations, GUIDER), by label.
+FIGURE_ORDER = ("IAPF", "RVO", "IQN", "IEQN", "ART-IQN", "Ada-IQN", "GUIDER (w/o RA)", "GUIDER-Ada", "GUIDER-ART", "GUIDER")
+
+
+def _matching(wanted: Sequence[str], labels: Sequence[str]) -> list[str]:
+    """The run's labels that match ``wanted`` case-insensitively (``iapf`` is IAPF), in ``wanted``'s order."""
+    by_key = {label.casefold(): label for label in labels}
+    return [by_key[w.casefold()] for w in wanted if w.casefold() in by_key]
+
+
+def figure_order(labels: Sequence[str]) -> list[str]:
+    """Every label of a run, the paper's methods first in :data:`FIGURE_ORDER` (any case), then the others."""
+    known = _matching(FIGURE_ORDER, labels)
+    return known + [label for label in labels if label not in known]
+
+
 def write_report(
     results: EvaluationResults,
     out: str | os.PathLike[str],
     trajectories: tuple[str, int] | None = None,
 ) -> dict[str, Path]:
     """
-    Everything under ``out``: tables (:func:`write_tables`), ``fig5_metrics.png`` (the methods of the paper's Table 3
-    when the run has any of them, else all), ``fig8_ablation_tsr.png`` (TSR of the paper's Fig. 8 ablation, when the
+    Everything under ``out``: tables (:func:`write_tables`), ``fig5_metrics.png`` (every method of the run, in
+    :func:`figure_order`), ``fig8_ablation_tsr.png`` (TSR of the paper's Fig. 8 ablation, when the
     run has at least two of its methods) and, if asked, ``fig7_trajectories.png``.
 
     :param results: The run.
@@ -283,9 +324,8 @@ def write_report(
     """
     paths = write_tables(results, out)
     if results.episodes:
-        main = [label for label in TABLE3_METHODS if label in results.labels] or list(results.labels)
-        paths["fig5"] = plot_metrics_vs_robots(results, Path(out) / "fig5_metrics.png", labels=main)
-        ablation = [label for label in FIG8_METHODS if label in results.labels]
+        paths["fig5"] = plot_metrics_vs_robots(results, Path(out) / "fig5_metrics.png", labels=figure_order(results.labels))
+        ablation = _matching(FIG8_METHODS, results.labels)
         if len(ablation) >= 2:
             title = f"{results.protocol.name}: component-wise ablation (Fig. 8 style)"
             path = Path(out) / "fig8_ablation_tsr.png"

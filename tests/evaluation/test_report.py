@@ -25,6 +25,46 @@ def test_ranking_is_direction_aware_and_ties_share_a_mark():
     assert _ranks("cr", values) == [0, 2, 1, 2]  # lower is better
 
 
+def test_a_mark_singles_something_out():
+    tied = [Summary(v, 0.0, 1) for v in (0.8, 0.0, 0.0)]
+    assert _ranks("tsr", tied) == [0, 2, 2]  # the two 0 % are the worst, not "second best"
+    assert _ranks("tsr", [Summary(0.0, 0.0, 1)] * 3) == [2, 2, 2]  # all tied: nothing stands out
+    assert _ranks("tsr", [Summary(v, 0.0, 1) for v in (0.8, 0.0, 0.0, 0.5)]) == [0, 2, 2, 1]
+    assert _ranks("cr", [Summary(v, 0.0, 1) for v in (0.0, 0.0, 0.1)]) == [0, 0, 1]
+
+
+def test_fig5_draws_every_method_in_any_case_and_an_empty_act_panel(tmp_path, monkeypatch):
+    import sb3_guider.evaluation.report as report
+
+    methods = [MethodSpec("iapf"), MethodSpec("rvo"), MethodSpec("iapf", {"k_rep": 50.0}, label="GUIDER")]
+    results = evaluate(methods, tiny_protocol().with_trials(1), progress=False)
+    assert report.figure_order(results.labels) == ["iapf", "rvo", "GUIDER"]  # lowercase labels are the paper's
+    assert report.figure_order(["mine", "guider", "IQN"]) == ["IQN", "guider", "mine"]
+    real_summary = EvaluationResults.summary
+
+    def never_arrives(self, label, condition=None):  # ACT of a method none of whose robots reached its goal
+        summary = dict(real_summary(self, label, condition))
+        if label == "rvo":
+            summary["act"] = Summary(float("nan"), float("nan"), 0)
+        return summary
+
+    monkeypatch.setattr(EvaluationResults, "summary", never_arrives)
+    captured = {}
+    savefig = report.Figure.savefig
+
+    def keep(fig, path, *args, **kwargs):
+        captured["fig"] = fig
+        return savefig(fig, path, *args, **kwargs)
+
+    monkeypatch.setattr(report.Figure, "savefig", keep)
+    report.plot_metrics_vs_robots(results, tmp_path / "fig5.png", labels=report.figure_order(results.labels))
+    tsr, _, act = captured["fig"].axes
+    assert tsr.get_legend_handles_labels()[1] == results.labels  # every method, lowercase ones included
+    assert act.get_legend_handles_labels()[1] == ["iapf", "GUIDER"]
+    assert "no robot arrived: rvo" in [t.get_text() for t in act.texts]
+    assert sorted(act.get_xticks()) == [2.0, 3.0]
+
+
 def test_report_files_and_figures(tmp_path):
     protocol = tiny_protocol().with_trials(2)
     results = evaluate(["iapf", "rvo", MethodSpec("iapf", {"k_rep": 50.0}, label="weak-iapf")], protocol, progress=False)
@@ -65,7 +105,7 @@ def test_fig5_draws_the_table3_methods_and_fig8_the_ablation(tmp_path, monkeypat
 
     monkeypatch.setattr(report, "plot_metrics_vs_robots", recording_plot)
     paths = write_report(results, tmp_path)
-    assert drawn["fig5_metrics.png"] == (["IAPF", "RVO", "GUIDER"], ("tsr", "cr", "act"))  # the paper's order
+    assert drawn["fig5_metrics.png"] == (["IAPF", "RVO", "IQN", "GUIDER"], ("tsr", "cr", "act"))  # all, the paper's order
     assert drawn["fig8_ablation_tsr.png"] == (["IQN", "GUIDER"], ("tsr",))
     assert paths["fig8"].is_file() and paths["fig8"].name == "fig8_ablation_tsr.png"
     with pytest.raises(ValueError, match=r"labels \['ART-IQN'\] are not methods of this run"):
