@@ -18,8 +18,8 @@ $(STAMP): setup.cfg pyproject.toml constraints.txt
 # One scripted episode per world (seconds), then the whole GUIDER pipeline at the quick preset (minutes; resumable:
 # rerun to continue, `guider reproduce --dry-run --preset quick --out results/quick` shows what is left).
 demo: $(STAMP)
-	$(VENV)/bin/guider demo --world maritime --out results/demo
-	$(VENV)/bin/guider demo --world terrestrial --out results/demo
+	$(VENV)/bin/guider demo --env maritime --out results/demo
+	$(VENV)/bin/guider demo --env terrestrial --out results/demo
 	$(VENV)/bin/guider reproduce --preset quick --env both --out results/quick
 
 test: lint type pytest

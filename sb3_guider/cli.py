@@ -6,6 +6,7 @@ protocol (``zoo_configs/eval/*.yml``) and write tables and figures. ``guider evo
 ``guider distill``: snapshots -> teacher labels -> Policy Guidance Model -> validation (resumable stages).
 ``guider train``: IQN/IEQN on the curriculum, with checkpoints, optional PGM guidance and resume. ``guider
 reproduce``: the full GUIDER pipeline (distill -> train -> evolve -> evaluate -> report) as resumable stages.
+``guider import-reference``: the reference code's pretrained IQN (``network_params.pth``) as an IQN zip.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from guider_envs.rendering import rollout_frames, save_episode
 from guider_envs.scripted import steer_to_goal
 from sb3_guider.baselines import IAPFController, RVOController
 from sb3_guider.commands.distill import add_distill_parser
+from sb3_guider.commands.import_reference import add_import_reference_parser
 from sb3_guider.commands.reproduce import add_reproduce_parser
 from sb3_guider.commands.train import add_train_parser
 from sb3_guider.commands.tune import add_tune_parser
@@ -149,28 +151,34 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The commands' docstrings as written, and every option's default after its help."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``guider`` command."""
     from sb3_guider.version import __version__
 
-    parser = argparse.ArgumentParser(prog="guider", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="guider", description=__doc__, formatter_class=HelpFormatter)
     parser.add_argument("--version", action="version", version=f"guider (sb3-guider) {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="run and render one scripted episode")
-    demo.add_argument("--world", choices=["maritime", "terrestrial"], default="maritime")
-    demo.add_argument("--robots", type=int, default=5)
-    demo.add_argument("--obstacles", type=int, default=6)
+    demo.add_argument(
+        "--env", "--world", dest="world", choices=["maritime", "terrestrial"], default="maritime", help="the world"
+    )
+    demo.add_argument("--robots", type=int, default=5, help="robots in the world")
+    demo.add_argument("--obstacles", type=int, default=6, help="static obstacles")
     demo.add_argument("--vortices", type=int, default=6, help="ignored for terrestrial")
-    demo.add_argument("--max-steps", type=int, default=360)
+    demo.add_argument("--max-steps", type=int, default=360, help="episode cap (decisions)")
     demo.add_argument("--every", type=int, default=4, help="render every n-th step")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=int, default=0, help="scenario seed")
     demo.add_argument(
         "--controller",
         choices=["iapf", "rvo", "steer"],
         default="iapf",
         help="IAPF or RVO baseline, or a goal-seeking controller that ignores hazards",
     )
-    demo.add_argument("--out", default="results/demo")
+    demo.add_argument("--out", default="results/demo", help="output folder (<world>_episode.png and .gif)")
     demo.set_defaults(func=_demo)
 
     ev = sub.add_parser("evaluate", help="evaluate methods on a protocol (tables, CSV/JSON, figures; resumable)")
@@ -184,13 +192,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--protocol", required=True, help="a shipped protocol name (maritime, terrestrial, quick, ...) or a protocol YAML file"
     )
-    ev.add_argument("--workers", type=int, default=1)
+    ev.add_argument("--workers", type=int, default=1, help="worker processes running episodes")
     ev.add_argument("--out", default=None, help="output directory (default results/eval/<protocol>); reruns resume there")
     ev.add_argument("--trials", type=int, default=None, help="override the trials of every condition (first seeds)")
     ev.add_argument("--chunk-size", type=int, default=25, help="trials per work unit (resume granularity)")
     ev.add_argument("--trajectories", default=None, help="CONDITION:TRIAL of the Figure-7 panel (default: most robots, 0)")
     ev.add_argument("--no-trajectories", action="store_true", help="skip the Figure-7 panel")
-    ev.add_argument("--no-progress", action="store_true")
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=_evaluate)
 
     add_evolve_parser(sub)
@@ -198,12 +206,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_parser(sub)
     add_tune_parser(sub)
     add_reproduce_parser(sub)
+    add_import_reference_parser(sub)
+    for command in sub.choices.values():  # one look for every sub-command's --help, wherever it is defined
+        command.formatter_class = HelpFormatter
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``guider`` console script."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    if not (sys.argv[1:] if argv is None else argv):
+        parser.print_help(sys.stderr)  # the command list, rather than "the following arguments are required"
+        return 2
+    args = parser.parse_args(argv)
     args.argv = ["guider", *(sys.argv[1:] if argv is None else argv)]  # what ran, for reports
     try:
         return int(args.func(args))

@@ -55,14 +55,18 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--env", choices=["maritime", "terrestrial"], default="maritime")
+    parser.add_argument(
+        "--env", "--world", dest="env", choices=["maritime", "terrestrial"], default="maritime", help="the world"
+    )
     parser.add_argument("--out", required=True, help="output folder; a rerun resumes there")
     parser.add_argument("--snapshots", type=int, default=10_000, help="distinct snapshots to collect")
     parser.add_argument(
         "--behaviour", default="iapf", help="policy driving the robots: iapf, random, rvo, planner or an IQN checkpoint .zip"
     )
-    parser.add_argument("--teacher", choices=["planner", "llm"], default="planner")
-    parser.add_argument("--llm-model", default="gpt-4o-mini")
+    parser.add_argument(
+        "--teacher", choices=["planner", "llm"], default="planner", help="label source: the embedded planner or an LLM"
+    )
+    parser.add_argument("--llm-model", default="gpt-4o-mini", help="model of the llm teacher")
     parser.add_argument("--llm-base-url", default=None, help="OpenAI-compatible endpoint (e.g. http://localhost:11434/v1)")
     parser.add_argument("--llm-api-key-env", default="OPENAI_API_KEY", help="environment variable holding the API key")
     parser.add_argument("--epochs", type=int, default=40, help="PGM training epochs")

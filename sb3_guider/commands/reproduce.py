@@ -92,7 +92,7 @@ def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--env", choices=[*ENVS, "both"], default="both")
+    parser.add_argument("--env", "--world", dest="env", choices=[*ENVS, "both"], default="both", help="the world(s)")
     parser.add_argument("--preset", default="quick", help="quick, paper, or a preset YAML file")
     parser.add_argument("--out", default=None, help="output folder (default results/<preset>); a rerun resumes there")
     parser.add_argument("--stages", nargs="+", choices=STAGES, default=None, help="run only these stages (default all)")

@@ -56,8 +56,10 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--algo", choices=["iqn", "ieqn"], default="iqn")
-    parser.add_argument("--env", choices=["maritime", "terrestrial"], default="maritime")
+    parser.add_argument("--algo", choices=["iqn", "ieqn"], default="iqn", help="the algorithm")
+    parser.add_argument(
+        "--env", "--world", dest="env", choices=["maritime", "terrestrial"], default="maritime", help="the world"
+    )
     parser.add_argument(
         "--timesteps",
         type=int,
@@ -69,7 +71,7 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--config", default=None, help="YAML preset, e.g. zoo_configs/train/iqn_maritime.yml")
     parser.add_argument("--n-slots", type=int, default=None, help="VecEnv slots (default 21, a multiple of 3, 5 and 7)")
     parser.add_argument("--stage-steps", type=int, default=None, help="joint world steps per curriculum stage (default 0.5 M)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the algorithm and of the scenarios")
     parser.add_argument("--guidance", default=None, help="a PGM file (guider distill's pgm.pt): PGM-IQN exploration")
     parser.add_argument("--percentile", type=float, default=90.0, help="uncertainty trigger percentile of the guidance")
     parser.add_argument("--tensorboard", default=None, help="tensorboard log folder")
@@ -89,7 +91,7 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
     parser.add_argument("--log-interval", type=int, default=200, help="robot episodes between log dumps (SB3's log_interval)")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="torch device")
     parser.add_argument(
         "--threads",
         type=int,

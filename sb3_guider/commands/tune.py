@@ -1175,8 +1175,8 @@ def add_tune_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="first mark the study's RUNNING trials FAIL and issue them again: after a crash, when no other process runs",
     )
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--verbose", type=int, default=0)
+    parser.add_argument("--device", default="cpu", help="torch device of the trials")
+    parser.add_argument("--verbose", type=int, default=0, help="SB3 verbosity of the trials")
     parser.set_defaults(func=tune_main)
     return parser
 

@@ -19,25 +19,37 @@ def add_evolve_parser(subparsers: Any) -> argparse.ArgumentParser:
     :param subparsers: What ``ArgumentParser.add_subparsers()`` returned.
     """
     parser = subparsers.add_parser("evolve", help="evolve the risk-level function (GUIDER's semantic GA)")
-    parser.add_argument("--env", choices=["maritime", "terrestrial"], default="maritime")
+    parser.add_argument(
+        "--env",
+        "--world",
+        dest="env",
+        choices=["maritime", "terrestrial"],
+        default="maritime",
+        help="world of the fitness episodes",
+    )
     parser.add_argument("--checkpoint", required=True, help="the fixed Phase-1 IQN checkpoint (.zip)")
-    parser.add_argument("--operator", choices=["program", "llm"], default="program")
+    parser.add_argument(
+        "--operator",
+        choices=["program", "llm"],
+        default="program",
+        help="variation operator: program (offline, from the seed library) or llm (an LLM writes the offspring)",
+    )
     parser.add_argument("--out", default=None, help="checkpoint/report folder (default results/evolve/<env>)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--population", type=int, default=10)
-    parser.add_argument("--generations", type=int, default=10)
-    parser.add_argument("--elites", type=int, default=1)
-    parser.add_argument("--crossover-p", type=float, default=0.7)
-    parser.add_argument("--mutation-p", type=float, default=0.2)
-    parser.add_argument("--tournament", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the search")
+    parser.add_argument("--population", type=int, default=10, help="programs per generation")
+    parser.add_argument("--generations", type=int, default=10, help="generations (a rerun with more extends the run)")
+    parser.add_argument("--elites", type=int, default=1, help="best programs carried over unchanged")
+    parser.add_argument("--crossover-p", type=float, default=0.7, help="crossover probability")
+    parser.add_argument("--mutation-p", type=float, default=0.2, help="mutation probability")
+    parser.add_argument("--tournament", type=int, default=2, help="tournament size of the parent selection")
     parser.add_argument("--trials", type=int, default=10, help="fitness episodes per program")
-    parser.add_argument("--max-steps", type=int, default=360)
-    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--max-steps", type=int, default=360, help="episode cap of the fitness episodes")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes of the fitness episodes")
     parser.add_argument("--seed-dir", default=None, help="seed library of the program operator")
-    parser.add_argument("--llm-model", default="gpt-4o-mini")
-    parser.add_argument("--llm-base-url", default=None)
+    parser.add_argument("--llm-model", default="gpt-4o-mini", help="model of the llm operator")
+    parser.add_argument("--llm-base-url", default=None, help="OpenAI-compatible endpoint (None: api.openai.com)")
     parser.add_argument("--llm-api-key-env", default="OPENAI_API_KEY", help="environment variable holding the key")
-    parser.add_argument("--prompt-dir", default=None)
+    parser.add_argument("--prompt-dir", default=None, help="prompt folder of the llm operator (None: the shipped v1)")
     parser.set_defaults(func=evolve_main)
     return parser
 

@@ -63,3 +63,47 @@ def test_vec_env_renders_one_frame_per_world():
     assert not np.array_equal(frames[0], frames[1])
     tiled = venv.render(mode="rgb_array")
     assert tiled.shape[0] * tiled.shape[1] == 2 * frames[0].shape[0] * frames[0].shape[1]  # the two worlds tiled
+
+
+def _subparsers():
+    import argparse
+
+    from sb3_guider.cli import build_parser
+
+    parser = build_parser()
+    return parser, next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+
+
+COMMANDS = ("demo", "evaluate", "evolve", "distill", "train", "tune", "reproduce")
+
+
+def test_every_option_has_help_and_shows_its_default():
+    _, commands = _subparsers()
+    for name in COMMANDS:
+        command = commands[name]
+        bare = [a.option_strings[-1] for a in command._actions if a.option_strings and not a.help]
+        assert bare == [], f"guider {name}: options without help"
+        assert "(default: " in command.format_help(), name
+
+
+def test_env_and_world_are_one_option_in_every_command():
+    parser, _ = _subparsers()
+    assert parser.parse_args(["demo", "--env", "terrestrial"]).world == "terrestrial"
+    assert parser.parse_args(["demo", "--world", "terrestrial"]).world == "terrestrial"
+    for argv in (["train", "--out", "x"], ["distill", "--out", "x"], ["evolve", "--checkpoint", "m.zip"], ["reproduce"]):
+        assert parser.parse_args([*argv, "--world", "terrestrial"]).env == "terrestrial", argv[0]
+        assert parser.parse_args([*argv, "--env", "terrestrial"]).env == "terrestrial", argv[0]
+
+
+def test_guider_alone_lists_the_commands_and_version(capsys):
+    import pytest
+
+    assert main([]) == 2
+    err = capsys.readouterr().err
+    assert all(f"    {name}" in err for name in COMMANDS) and "Traceback" not in err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    from sb3_guider import __version__
+
+    assert capsys.readouterr().out.strip() == f"guider (sb3-guider) {__version__}"
