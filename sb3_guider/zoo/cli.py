@@ -151,6 +151,16 @@ def _check_guider_args(command: str, options: argparse.Namespace) -> None:
         warnings.warn(f"--vec-env {options.vec_env} is ignored: a guider env runs as one in-process MultiRobotVecEnv")
 
 
+def _print_enjoy_statistics() -> None:
+    """rl-zoo's enjoy prints episode statistics only for ``--n-envs 1``; a guider env has one slot per robot."""
+    from sb3_guider.zoo import vec_env
+
+    env = vec_env.LAST_TEST_ENV
+    if env is not None:
+        summary = env.episode_summary()
+        print(f"[sb3_guider.zoo] enjoy: {summary or 'no robot episode finished (raise -n)'}")
+
+
 def _allow_enjoy_without_requests() -> None:
     """
     ``rl_zoo3.enjoy`` imports its Hugging Face download helper, which needs ``requests`` (not a dependency of the
@@ -220,6 +230,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             import rl_zoo3.enjoy
 
             rl_zoo3.enjoy.enjoy()
+            _print_enjoy_statistics()
     except ZooConfigError as error:
         print(f"python -m sb3_guider.zoo {command}: error: {error}", file=sys.stderr)
         return 2

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.wrappers import HumanRendering, OrderEnforcing, PassiveEnvChecker
 from stable_baselines3.common.monitor import Monitor
 
@@ -46,6 +47,8 @@ from guider_envs import Curriculum, paper_curriculum, reference_curriculum
 from guider_envs.navigation_env import NavigationEnv
 from sb3_guider.common.vec_env import MultiRobotVecEnv
 
+#: The newest test env (enjoy's), whose finished episodes the wrapper reports after rl-zoo's enjoy returns.
+LAST_TEST_ENV: ZooMultiRobotVecEnv | None = None
 #: The entry point of the guider ids inside the zoo process (see :func:`sb3_guider.zoo.cli.use_multi_robot_vec_env`).
 ZOO_ENTRY_POINT = "sb3_guider.zoo.vec_env:ZooNavigationEnv"
 #: Named curricula accepted by ``env_kwargs["curriculum"]``.
@@ -214,8 +217,38 @@ class ZooMultiRobotVecEnv(MultiRobotVecEnv):
             render_mode=render_mode,
         )
         self.role = role
+        #: ``(reward, length, success, collided)`` of every robot episode a test env finished (enjoy's statistics).
+        self.finished_episodes: list[tuple[float, int, bool, bool]] = []
+        if role == "test":
+            global LAST_TEST_ENV
+            LAST_TEST_ENV = self
         if role != "probe":
             print(f"[sb3_guider.zoo] {role} env: {self.describe()}")
+
+    def step_wait(self) -> Any:
+        """The VecEnv step; a test env also records the robot episodes that ended."""
+        result = super().step_wait()
+        if self.role == "test":
+            for info in result[3]:
+                episode = info.get("episode")
+                if episode is not None:
+                    record = (float(episode["r"]), int(episode["l"]), bool(info.get("is_success")), bool(info.get("collided")))
+                    self.finished_episodes.append(record)
+        return result
+
+    def episode_summary(self) -> str | None:
+        """
+        One line of statistics of the robot episodes finished so far (what rl-zoo's enjoy prints for one env only),
+        or ``None`` if none finished.
+        """
+        if not self.finished_episodes:
+            return None
+        rewards, lengths, success, collided = np.array(self.finished_episodes, dtype=float).T
+        return (
+            f"{len(rewards)} robot episodes ({self.n_worlds} world(s) x {self.n_robots} robots): mean reward "
+            f"{rewards.mean():.2f} +/- {rewards.std():.2f}, mean length {lengths.mean():.1f} steps, "
+            f"success {success.mean():.1%}, collision {collided.mean():.1%}"
+        )
 
     def describe(self) -> str:
         """One line: slots, worlds, robots, padding and curriculum."""

@@ -112,3 +112,18 @@ def test_paper_curriculum_follows_the_world():
     assert ZooNavigationEnv(world="terrestrial", curriculum="paper").curriculum.stages[2].scenario.n_vortices == 0
     stages = ZooNavigationEnv(curriculum="paper").curriculum.stages
     assert [s.start_step for s in stages] == [0, 500_000, 1_000_000] and stages[2].scenario.n_vortices == 6
+
+
+def test_a_test_env_keeps_enjoys_episode_statistics():
+    """rl-zoo's enjoy prints statistics only for --n-envs 1: the test env records them for the wrapper to print"""
+    import sb3_guider.zoo.vec_env as zoo_vec_env
+
+    venv = ZooMultiRobotVecEnv(factories(3, n_robots=3, n_obstacles=1, n_vortices=1, max_steps=6))
+    assert zoo_vec_env.LAST_TEST_ENV is venv and venv.episode_summary() is None
+    venv.reset()
+    for _ in range(8):
+        venv.step(np.random.default_rng(0).integers(9, size=venv.num_envs))
+    assert len(venv.finished_episodes) >= 3
+    summary = venv.episode_summary()
+    assert summary.startswith(f"{len(venv.finished_episodes)} robot episodes (1 world(s) x 3 robots): mean reward ")
+    assert "success" in summary and "collision" in summary

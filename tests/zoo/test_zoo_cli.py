@@ -92,6 +92,7 @@ def test_enjoy_runs_the_trained_agent(maritime_run):
     result = zoo("enjoy", "--algo", "iqn", "--env", MARITIME, "-f", folder, "-n", 40, "--n-envs", 3, "--no-render", cwd=folder)
     assert "guider-Maritime-v0_1/guider-Maritime-v0.zip" in result.stdout
     assert "[sb3_guider.zoo] test env: MultiRobotVecEnv with 3 slots = 1 world(s) x 3 robots" in result.stdout
+    assert "[sb3_guider.zoo] enjoy: " in result.stdout  # our statistics: rl-zoo prints its own for one env only
 
 
 def test_ieqn_trains_on_maritime(tmp_path):
