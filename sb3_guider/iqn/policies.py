@@ -623,15 +623,25 @@ class IQNPolicy(BasePolicy):
 
     def uncertainty(
         self, observation: np.ndarray | dict[str, np.ndarray] | PyTorchObs, tail_fraction: float = 0.1
-    ) -> th.Tensor:
+    ) -> np.ndarray:
         """
         Uncertainty ``U(s)`` of GUIDER Eq. 2 on the sorted midpoint grid of ``n_tau_act`` fractions:
         ``max_a`` (mean of the top ``m`` quantiles - mean of the bottom ``m``), ``m = floor(tail_fraction * n_tau_act)``.
 
+        Larger means a wider return distribution (more uncertain). It is ``>= 0`` when the network's quantiles grow
+        with the fraction, as a trained one's do; nothing enforces that, so an untrained (or barely trained)
+        network can give negative values.
+
         :param observation: A batch of observations
         :param tail_fraction: Share of the fractions in each tail
-        :return: One value per sample, shape ``(batch_size,)``
+        :return: One value per sample, a numpy array of shape ``(batch_size,)`` (as SB3's ``predict`` returns numpy)
         """
+        return self._uncertainty_tensor(observation, tail_fraction).cpu().numpy()
+
+    def _uncertainty_tensor(
+        self, observation: np.ndarray | dict[str, np.ndarray] | PyTorchObs, tail_fraction: float = 0.1
+    ) -> th.Tensor:
+        """:meth:`uncertainty` as a tensor on the policy's device (for internal callers that stay in torch)."""
         return quantile_uncertainty(self.risk_neutral_quantiles(observation), tail_fraction=tail_fraction)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:

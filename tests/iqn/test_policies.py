@@ -154,7 +154,9 @@ def test_uncertainty_of_a_linear_quantile_function():
     # Z(τ)[a] = slope_a * τ: top-3 fractions of the 32-grid average 30.5/32, bottom-3 average 1.5/32
     policy.quantile_net = StubQuantiles([0.0, 5.0, -1.0], [1.0, 3.0, 2.0])
     u = policy.uncertainty(np.zeros((2, 1), dtype=np.float32))
-    np.testing.assert_allclose(u.numpy(), [3.0 * 29.0 / 32.0] * 2, rtol=1e-6)
+    assert isinstance(u, np.ndarray) and u.shape == (2,)  # numpy, like SB3's public methods
+    np.testing.assert_allclose(u, [3.0 * 29.0 / 32.0] * 2, rtol=1e-6)
+    assert th.equal(policy._uncertainty_tensor(np.zeros((2, 1), dtype=np.float32)), th.as_tensor(u))
     # Unsorted fractions are sorted (with their quantiles) first
     taus = th.rand(4, 40)
     quantiles = 2.0 * taus.unsqueeze(-1).expand(4, 40, 2).clone()  # (batch_size, n_tau, n_actions)
