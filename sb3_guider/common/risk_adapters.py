@@ -76,10 +76,12 @@ class _CallOverrun(Exception):
 
 class _DeploymentTimer:
     """
-    Interrupts a call that overruns its budget with ``SIGALRM`` (``setitimer``), in the main thread only.
+    Interrupts a call that overruns its CPU-time budget with ``SIGVTALRM`` (``setitimer(ITIMER_VIRTUAL)``), in the
+    main thread only. CPU time, not wall time: a call preempted on a loaded machine is not an overrun, so the verdict
+    does not depend on the load (and a seeded evaluation stays deterministic).
 
-    The handler is installed once, and only where ``SIGALRM`` has no other owner (a test runner's timeout keeps
-    its own); elsewhere the duration is only measured after the call. A pure-Python loop is interrupted within the
+    The handler is installed once, and only where ``SIGVTALRM`` has no other owner; elsewhere the CPU time is only
+    measured after the call. A pure-Python loop is interrupted within the
     budget; a single C-level operation (one huge integer product) finishes first, which is why the sandbox's
     child-process limits stay the gate and this is the second line.
     """
@@ -96,14 +98,14 @@ class _DeploymentTimer:
             return False
         if cls.installed is None:
             try:
-                if signal.getsignal(signal.SIGALRM) in (signal.SIG_DFL, None):
-                    signal.signal(signal.SIGALRM, cls._handler)
+                if signal.getsignal(signal.SIGVTALRM) in (signal.SIG_DFL, None):
+                    signal.signal(signal.SIGVTALRM, cls._handler)
                     cls.installed = True
                 else:
                     cls.installed = False
             except (ValueError, OSError):
                 cls.installed = False
-        return bool(cls.installed) and signal.getsignal(signal.SIGALRM) == cls._handler
+        return bool(cls.installed) and signal.getsignal(signal.SIGVTALRM) == cls._handler
 
     @classmethod
     def _handler(cls, signum: int, frame: Any) -> None:
@@ -131,7 +133,8 @@ class FunctionRisk:
     :param fn: The risk function.
     :param min_alpha: Lower clamp of the returned levels.
     :param physics: Gives the observation layout and robot radius.
-    :param max_call_seconds: Budget of one call (interrupted where possible, see :class:`_DeploymentTimer`).
+    :param max_call_seconds: CPU-time budget of one call (interrupted where possible, see :class:`_DeploymentTimer`);
+        500 times the sandbox's per-call limit, so only a program that misbehaves at deployment reaches it.
     :param needs_quantiles: Ask the policy for the quantiles (the situations then carry ``U(s)`` and the spread).
     :param rich: Give the function :class:`RichSituation` views (time to collision, current estimate); implied by
         ``needs_quantiles``.
@@ -142,7 +145,7 @@ class FunctionRisk:
         fn: Callable[[Situation], float],
         min_alpha: float = MIN_ALPHA,
         physics: PhysicsConfig = MARITIME_PHYSICS,
-        max_call_seconds: float = 0.01,
+        max_call_seconds: float = 0.05,
         needs_quantiles: bool = False,
         rich: bool = False,
     ) -> None:
@@ -242,17 +245,17 @@ class FunctionRisk:
         import time
 
         timer = _DeploymentTimer.available()
-        start = time.perf_counter()
+        start = time.thread_time()
         try:
             if timer:
                 _DeploymentTimer.armed = True
-                signal.setitimer(signal.ITIMER_REAL, self.max_call_seconds)
+                signal.setitimer(signal.ITIMER_VIRTUAL, self.max_call_seconds)
             try:
                 value = self.fn(situation)
             finally:
                 if timer:
                     _DeploymentTimer.armed = False
-                    signal.setitimer(signal.ITIMER_REAL, 0.0)
+                    signal.setitimer(signal.ITIMER_VIRTUAL, 0.0)
         except _CallOverrun:
             self.disabled = True
             self._fail("overrun", f"interrupted after {self.max_call_seconds * 1e3:.1f} ms")
@@ -260,7 +263,7 @@ class FunctionRisk:
         except Exception as error:
             self._fail("raised", f"{type(error).__name__}: {error}"[:200])
             return None
-        elapsed = time.perf_counter() - start
+        elapsed = time.thread_time() - start
         if elapsed > self.max_call_seconds:
             self.disabled = True
             self._fail("overrun", f"{elapsed * 1e3:.1f} ms (budget {self.max_call_seconds * 1e3:.1f} ms)")

@@ -93,10 +93,15 @@ class FitnessResult:
 
     :param fitness: Scalar fitness (higher is better).
     :param metrics: What it was computed from (TSR, CR, ACT, ...).
+    :param episodes: Per-episode scores, in the fitness's fixed episode order (paired comparisons), if it has them.
+    :param source: The program that earned the score when the fitness changed it (constants tuned); the GA then
+        puts it in the candidate's place. ``None``: the program as given.
     """
 
     fitness: float
     metrics: dict[str, float] = field(default_factory=dict)
+    episodes: tuple[float, ...] = ()
+    source: str | None = None
 
 
 class FitnessFunction(Protocol):
@@ -287,7 +292,10 @@ class _Checkpoint:
                 raise ValueError(f"{self.out} holds a run with other settings: {previous} (now {header}); use another --out")
         config_path.write_text(json.dumps(header, indent=2))
         for line in self._lines(SCORES_FILE):
-            self.scores[line["hash"]] = FitnessResult(line["fitness"], line["metrics"])
+            result = FitnessResult(line["fitness"], line["metrics"], tuple(line.get("episodes", ())), line.get("source"))
+            self.scores[line["hash"]] = result
+            if result.source is not None:
+                self.scores.setdefault(program_hash(result.source), replace(result, source=None))
         for line in self._lines(GENERATIONS_FILE):
             if line["generation"] == len(self.generations):
                 self.generations.append(Generation.from_dict(line))
@@ -319,7 +327,14 @@ class _Checkpoint:
         for source, result in zip(sources, results, strict=True):
             key = program_hash(source)
             self.scores[key] = result
-            self._append(SCORES_FILE, {"hash": key, "fitness": result.fitness, "metrics": result.metrics})
+            if result.source is not None:
+                self.scores.setdefault(program_hash(result.source), replace(result, source=None))
+            entry: dict[str, Any] = {"hash": key, "fitness": result.fitness, "metrics": result.metrics}
+            if result.episodes:
+                entry["episodes"] = list(result.episodes)
+            if result.source is not None:
+                entry["source"] = result.source
+            self._append(SCORES_FILE, entry)
 
     def add_generation(self, generation: Generation) -> None:
         self.generations.append(generation)
@@ -453,6 +468,7 @@ def run_evolution(
     validator: Callable[[str], ValidationResult] | None = None,
     description: dict[str, Any] | None = None,
     progress: Callable[[Generation], None] | None = None,
+    score_batch: int | None = None,
 ) -> EvolutionResult:
     """
     Run (or resume) the search.
@@ -468,6 +484,8 @@ def run_evolution(
     :param description: Extra settings that must match on resume (fitness settings, operator), stored in
         ``config.json``.
     :param progress: Called with every finished generation.
+    :param score_batch: Programs per fitness call (each batch is checkpointed when it returns); ``None``: the whole
+        generation's new programs in one call. ``1`` checkpoints after every candidate (a long fitness).
     :return: All generations.
     """
     header = {
@@ -484,11 +502,15 @@ def run_evolution(
         else:
             members, discarded, failures = breeder.next(checkpoint.generations[-1].population, index, rng)
         missing = list(dict.fromkeys(m.source for m in members if program_hash(m.source) not in checkpoint.scores))
-        if missing:
-            checkpoint.add_scores(missing, fitness(missing))
+        for start in range(0, len(missing), score_batch or len(missing) or 1):
+            batch = missing[start : start + (score_batch or len(missing))]
+            checkpoint.add_scores(batch, fitness(batch))  # a kill loses at most the batch being scored
         scored = []
         for member in members:
             score = checkpoint.scores[program_hash(member.source)]
+            if score.source is not None:  # the fitness tuned the program: the tuned one takes the slot
+                detail = {**member.detail, "tuned_from": program_hash(member.source)[:16]}
+                member = replace(member, source=score.source, detail=detail)
             scored.append(replace(member, fitness=float(score.fitness), metrics=dict(score.metrics)))
         generation = Generation(index, tuple(scored), tuple(discarded), tuple(failures))
         checkpoint.add_generation(generation)

@@ -60,3 +60,50 @@ def test_seed_fills_population_beyond_library():
     for result in results:
         assert result.source is not None
         ast.parse(result.source)
+
+
+def test_directed_mutations_apply_their_instruction():
+    from sb3_guider.evolution.operators import DEFAULT_INSTRUCTIONS
+
+    operator = ProgramOperator(parametric=True)
+    ada = dict(operator.library)["ada_distance"]
+    markers = {
+        "increase caution near fast head-on obstacles": "r.vx - s.vx",
+        "be less cautious when the nearest hazard is far or moving away": "return",
+        "decay caution as the goal gets closer": "s.goal_distance",
+        "use time to collision instead of raw distance": "s.ttc_",
+        "add a rule that forces alpha = 0 when a collision is imminent": "return 0.0",
+        "predict positions a few steps ahead and use the smallest predicted gap": "math.hypot",
+    }
+    assert set(markers) == set(DEFAULT_INSTRUCTIONS)
+    rng = np.random.default_rng(0)
+    for instruction, marker in markers.items():
+        result = operator.mutate(Parent(ada), rng, instruction)
+        assert result.detail["instruction_applied"], instruction
+        assert marker in result.source and result.source != ada, (instruction, result.source)
+        check_static(result.source)
+    blind = operator.mutate(Parent(ada), rng, "something the operator does not know")
+    assert blind.source is not None and not blind.detail["instruction_applied"]
+
+
+def test_offspring_never_borrow_unbound_names_and_are_rarely_discarded():
+    from sb3_guider.evolution import SandboxLimits, validate_many
+    from sb3_guider.evolution.operators import DEFAULT_INSTRUCTIONS
+
+    operator = ProgramOperator(parametric=True)
+    rng = np.random.default_rng(1)
+    pool = [source for _, source in operator.library]
+    offspring = []
+    for step in range(40):
+        first, second = pool[int(rng.integers(len(pool)))], pool[int(rng.integers(len(pool)))]
+        if step % 2:
+            result = operator.crossover(Parent(first), Parent(second), rng)
+        else:
+            result = operator.mutate(Parent(first), rng, DEFAULT_INSTRUCTIONS[step % len(DEFAULT_INSTRUCTIONS)])
+        if result.source is not None:
+            offspring.append(result.source)
+            pool.append(result.source)
+    verdicts = validate_many(offspring, SandboxLimits(n_situations=40), workers=2)
+    rules = [v.rule for v in verdicts if not v.ok]
+    assert not {"unknown-name", "runtime-error"} & set(rules), rules  # no unbound or undefined names
+    assert len(rules) / len(offspring) < 0.05, rules
