@@ -4,7 +4,9 @@ Four resumable stages, each writing into ``--out``:
 
 1. ``collect``: :func:`~sb3_guider.guidance.collect_snapshots` on the paper's curriculum -> ``snapshots.npz``;
 2. ``label``: a :class:`~sb3_guider.guidance.PlannerTeacher` (default) or an
-   :class:`~sb3_guider.guidance.LLMTeacher` -> ``labels.sqlite`` (resumes by itself, batch by batch);
+   :class:`~sb3_guider.guidance.LLMTeacher` -> ``labels.sqlite`` (resumes by itself, batch by batch). An LLM
+   endpoint that cannot be reached stops it at the first request, and a run that got no label at all is not
+   recorded as finished (a rerun asks those snapshots again);
 3. ``train``: :func:`~sb3_guider.guidance.train_pgm` on a seeded 80/20 split of the labels -> ``pgm.pt``;
 4. ``validate``: :func:`~sb3_guider.guidance.validate_pgm` on the held-out 20 %, inference times ->
    ``validation.json`` and ``reliability.png``.
@@ -64,8 +66,17 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--behaviour", default="iapf", help="policy driving the robots: iapf, random, rvo, planner or an IQN checkpoint .zip"
     )
     parser.add_argument(
-        "--teacher", choices=["planner", "llm"], default="planner", help="label source: the embedded planner or an LLM"
+        "--teacher",
+        choices=["planner", "llm", "simulator"],
+        default="planner",
+        help="label source: the embedded planner, an LLM, or the privileged simulator teacher (best action and "
+        "per-action collision labels for the PGM's safety head; needs an IQN checkpoint as --behaviour)",
     )
+    parser.add_argument(
+        "--rounds", type=int, default=2, help="DAgger rounds of the simulator teacher (round r >= 1 collects the states "
+        "of the behaviour under round r-1's safety veto)"
+    )  # fmt: skip
+    parser.add_argument("--alpha", type=float, default=0.25, help="CVaR level of the behaviour (simulator teacher)")
     parser.add_argument("--llm-model", default="gpt-4o-mini", help="model of the llm teacher")
     parser.add_argument("--llm-base-url", default=None, help="OpenAI-compatible endpoint (e.g. http://localhost:11434/v1)")
     parser.add_argument("--llm-api-key-env", default="OPENAI_API_KEY", help="environment variable holding the API key")
@@ -254,9 +265,26 @@ def run_distill(args: argparse.Namespace) -> dict[str, Any]:
 
     def label() -> dict[str, Any]:
         from sb3_guider.guidance import LabelStore, label_snapshots, load_snapshots
+        from sb3_guider.guidance.llm import LLMEndpointError
 
+        snapshots = load_snapshots(snap_path)
+        keys = {s.key for s in snapshots}
         with LabelStore(label_path) as store:
-            stats = label_snapshots(teacher, load_snapshots(snap_path), store, progress=progress)
+            # A run whose every snapshot failed (a dead endpoint, a model that never answers the format) was not
+            # recorded as finished: this run asks for those snapshots again instead of skipping their failures.
+            retry = not keys & store.done_keys(teacher.identity, include_failures=False)
+            try:
+                stats = label_snapshots(teacher, snapshots, store, retry_failures=retry, progress=progress)
+            except LLMEndpointError as error:  # fatal at the first request: on the console, the stage not finished
+                raise ValueError(f"the label stage stopped: {error}; it is not recorded as finished") from error
+            if keys and not keys & store.done_keys(teacher.identity, include_failures=False):
+                failures = {key: error for key, error, _ in store.failures(teacher.identity) if key in keys}
+                first = next(iter(failures.values()), "none recorded")
+                raise ValueError(
+                    f"the label stage got no label for any of the {len(keys)} snapshots ({len(failures)} failures, "
+                    f"e.g. {first!r}; all of them in {label_path}); it is not recorded as finished, so a rerun asks "
+                    "again. Check the teacher (the LLM's endpoint, model name and prompt)"
+                )
             return {"stats": stats, "counts": store.counts(teacher.identity)}
 
     digest, did = _run_stage(log, "label", label_cfg, [label_path], bool(ran), label)
@@ -321,6 +349,36 @@ def run_distill(args: argparse.Namespace) -> dict[str, Any]:
     return {"ran": ran, "skipped": [s for s in STAGES if s not in ran], "report": report}
 
 
+def run_privileged(args: argparse.Namespace) -> dict[str, Any]:
+    """``guider distill --teacher simulator``: :func:`~sb3_guider.guidance.privileged.distill_privileged`."""
+    from sb3_guider.guidance.privileged import PrivilegedDistillConfig, distill_privileged
+
+    if not str(args.behaviour).endswith(".zip") or not Path(args.behaviour).is_file():
+        raise ValueError(
+            "--teacher simulator labels the states of an IQN policy: --behaviour must be an IQN checkpoint .zip, "
+            f"got {args.behaviour!r}"
+        )
+    if not 0.0 < args.alpha <= 1.0:
+        raise ValueError(f"--alpha must be in (0, 1], got {args.alpha}")
+    config = PrivilegedDistillConfig(
+        world=args.env,
+        rounds=args.rounds,
+        states_per_round=args.snapshots,
+        alpha=args.alpha,
+        epochs=args.epochs,
+        seed=args.seed,
+    )
+    report = distill_privileged(args.out, args.behaviour, config, progress=not args.no_progress)
+    safety = report["safety"]
+    print(
+        f"PGM safety head on {safety['n_states']} held-out states of the last round: AUC {safety['auc']:.3f}, "
+        f"Brier {safety['brier']:.4f}, precision {safety['precision']:.3f} / recall {safety['recall']:.3f} at "
+        f"{safety['threshold']}; fine coverage {report['fine_coverage']:.3f} / accuracy {report['fine_accuracy']:.3f}"
+    )
+    print(json.dumps({"out": args.out, "pgm": str(Path(args.out) / "pgm.pt")}))
+    return report
+
+
 def distill_main(args: argparse.Namespace) -> int:
     """
     ``guider distill``: run or resume the pipeline and print the validation summary.
@@ -328,6 +386,9 @@ def distill_main(args: argparse.Namespace) -> int:
     :param args: Parsed arguments.
     :return: Exit status.
     """
+    if args.teacher == "simulator":
+        run_privileged(args)
+        return 0
     result = run_distill(args)
     print(format_summary(result["report"]))
     print(json.dumps({"out": args.out, "ran": result["ran"], "skipped": result["skipped"]}))

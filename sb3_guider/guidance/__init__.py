@@ -6,7 +6,7 @@ Offline pipeline: :func:`collect_snapshots` -> :func:`label_snapshots` (a :class
 """
 
 from sb3_guider.guidance.callback import PGMGuidance
-from sb3_guider.guidance.llm import LLMConfig, LLMTeacher, PromptTemplate, parse_reply
+from sb3_guider.guidance.llm import LLMConfig, LLMEndpointError, LLMTeacher, PromptTemplate, parse_reply
 from sb3_guider.guidance.mixing import UncertaintyTrigger, linear_lambda, mix_q
 from sb3_guider.guidance.pgm import (
     BRANCH_COARSE,
@@ -56,6 +56,7 @@ __all__ = [
     "FINE_TO_COARSE",
     "CollisionRisk",
     "LLMConfig",
+    "LLMEndpointError",
     "LLMTeacher",
     "Label",
     "LabelFailure",

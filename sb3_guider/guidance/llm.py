@@ -9,6 +9,11 @@ robot frame with y to the LEFT. The reply must end with the strict line
 Confidence: ``"vote"`` (self-consistency) asks ``n_samples`` independent completions and uses the share of *all*
 requested samples that voted for the winning action (failed samples count against it); ``"stated"`` uses the model's
 stated confidence (averaged over the winning votes when ``n_samples > 1``).
+
+Retries are the ``openai`` client's own (``max_retries``: timeouts, connection errors, 408/409/429/5xx, with its
+exponential backoff and the server's ``Retry-After``). An endpoint where nothing listens is fatal: a connection error
+before the endpoint ever answered raises :class:`LLMEndpointError` (after the client's retries, a few seconds)
+instead of recording every snapshot as a failure; once it has answered, errors are recorded per snapshot.
 """
 
 from __future__ import annotations
@@ -16,10 +21,8 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-import random
 import re
 import string
-import time
 from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -145,6 +148,10 @@ def parse_reply(text: str | None) -> tuple[int, float, str] | None:
     return int(match.group(1)), confidence, "\n".join(lines[:-1]).strip()
 
 
+class LLMEndpointError(ConnectionError):
+    """The chat-completions endpoint cannot be reached (nothing listens, wrong host): no snapshot can be labelled."""
+
+
 @dataclass(frozen=True)
 class LLMConfig:
     """
@@ -159,8 +166,9 @@ class LLMConfig:
     :param temperature: Sampling temperature.
     :param max_tokens: Completion length cap.
     :param timeout: Per-request timeout (s).
-    :param max_retries: Retries of a request after a timeout, connection error, 429 or 5xx.
-    :param backoff: First retry delay (s); doubles per retry, with up to 25 % jitter, capped at 30 s.
+    :param max_retries: Retries of a request after a timeout, connection error, 408, 409, 429 or 5xx: the ``openai``
+        client's ``max_retries`` (its backoff: 0.5 s doubling up to 8 s with jitter, or the server's ``Retry-After``).
+    :param backoff: Unused: the ``openai`` client's backoff applies (kept so that existing configs still load).
     :param concurrency: Requests in flight at once.
     """
 
@@ -202,9 +210,10 @@ class LLMTeacher:
                 base_url=config.base_url,
                 api_key=os.environ.get(config.api_key_env) or "no-key",  # local servers ignore it
                 timeout=config.timeout,
-                max_retries=0,  # retries are ours: same policy for every server, failures recorded
+                max_retries=config.max_retries,  # the client's own retries and backoff
             )
         self.client = client
+        self._answered = False  # whether the endpoint ever answered (then connection errors are per snapshot)
 
     @property
     def identity(self) -> str:
@@ -213,31 +222,41 @@ class LLMTeacher:
         return f"llm:{c.model}:{self.prompt.version}-{self.prompt.digest}:{c.confidence}x{c.n_samples}:T{c.temperature:g}"
 
     def _request(self, messages: list[dict[str, str]]) -> tuple[str | None, str]:
-        """One completion with retries. Returns ``(content, "")`` or ``(None, error)``."""
+        """
+        One completion (the client retries). Returns ``(content, "")`` or ``(None, error)``.
+
+        :raises LLMEndpointError: On a connection error before the endpoint ever answered.
+        """
         import openai
 
-        retryable = (openai.APITimeoutError, openai.APIConnectionError, openai.RateLimitError, openai.InternalServerError)
-        error = ""
-        for attempt in range(self.config.max_retries + 1):
-            if attempt:
-                delay = min(30.0, self.config.backoff * 2 ** (attempt - 1))
-                time.sleep(delay * (1.0 + 0.25 * random.random()))
-            try:
-                reply = self.client.chat.completions.create(
-                    model=self.config.model,
-                    messages=messages,
-                    temperature=self.config.temperature,
-                    max_tokens=self.config.max_tokens,
-                    n=1,  # Ollama and llama.cpp ignore n > 1: self-consistency is n separate requests
-                )
-                return reply.choices[0].message.content or "", ""
-            except openai.APITimeoutError:
-                error = "timeout"
-            except retryable as exc:
-                error = f"{type(exc).__name__}: {getattr(exc, 'status_code', '')} {exc}".strip()
-            except openai.APIError as exc:  # 4xx and other API errors: asking again will not help
-                return None, f"{type(exc).__name__}: {getattr(exc, 'status_code', '')} {exc}".strip()
-        return None, f"{error} (after {self.config.max_retries + 1} attempts)"
+        attempts = f"after {self.config.max_retries + 1} attempts"
+        try:
+            reply = self.client.chat.completions.create(
+                model=self.config.model,
+                messages=messages,
+                temperature=self.config.temperature,
+                max_tokens=self.config.max_tokens,
+                n=1,  # Ollama and llama.cpp ignore n > 1: self-consistency is n separate requests
+            )
+        except openai.APITimeoutError:
+            return None, f"timeout ({attempts})"
+        except openai.APIConnectionError as exc:
+            cause = f": {exc.__cause__}" if exc.__cause__ is not None else ""
+            if not self._answered:
+                url = self.config.base_url or "the openai default endpoint"
+                raise LLMEndpointError(
+                    f"cannot reach the LLM endpoint {url} ({type(exc).__name__}{cause}, {attempts}); "
+                    "is the server running at that address (--llm-base-url)?"
+                ) from exc
+            return None, f"{type(exc).__name__}{cause} ({attempts})"
+        except openai.APIStatusError as exc:
+            self._answered = True  # it is there, it said no
+            retried = f" ({attempts})" if exc.status_code in (408, 409, 429) or exc.status_code >= 500 else ""
+            return None, f"{type(exc).__name__}: {exc.status_code} {exc}{retried}"
+        except openai.APIError as exc:  # anything else the API raises: asking again will not help
+            return None, f"{type(exc).__name__}: {exc}".strip()
+        self._answered = True
+        return reply.choices[0].message.content or "", ""
 
     def _combine(self, replies: list[tuple[str | None, str]]) -> Label | LabelFailure:
         parsed = [parse_reply(text) for text, _ in replies]

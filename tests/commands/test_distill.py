@@ -89,3 +89,31 @@ def test_distill_bad_arguments_exit_2(tmp_path, capsys, extra, message):
     err = capsys.readouterr().err
     assert "guider distill: error:" in err and message in err
     assert not (tmp_path / "d" / "stages.json").exists()
+
+
+def test_distill_with_an_unreachable_llm_fails_at_once_and_a_stage_of_only_failures_is_not_finished(tmp_path, capsys):
+    from tests.guidance.test_llm import GOOD, ChatServer, _dead_url
+
+    def distill(url):
+        argv = ["distill", "--env", "terrestrial", "--out", str(tmp_path), "--snapshots", "10", "--epochs", "1"]
+        code = main([*argv, "--no-progress", "--teacher", "llm", "--llm-model", "m", "--llm-base-url", url])
+        return code, capsys.readouterr()
+
+    url = _dead_url()
+    code, captured = distill(url)
+    assert code == 2 and f"cannot reach the LLM endpoint {url}" in captured.err
+    assert "not recorded as finished" in captured.err
+    stages = json.loads((tmp_path / "stages.json").read_text())
+    assert "finished" in stages["collect"] and "label" not in stages
+
+    with ChatServer(lambda body, n: (200, "no idea", 0)) as server:  # answers, but never in the format
+        code, captured = distill(server.url)
+    assert code == 2 and "got no label for any of the" in captured.err and "unparseable reply" in captured.err
+    assert "label" not in json.loads((tmp_path / "stages.json").read_text())
+
+    with ChatServer(lambda body, n: (200, GOOD, 0)) as server:  # fixed: the rerun asks the failed snapshots again
+        code, captured = distill(server.url)
+    assert code == 0, captured.err
+    stages = json.loads((tmp_path / "stages.json").read_text())
+    assert "finished" in stages["label"] and stages["label"]["counts"]["failures"] == 0
+    assert stages["label"]["counts"]["labels"] == stages["collect"]["n_snapshots"]

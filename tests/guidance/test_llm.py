@@ -179,3 +179,30 @@ def test_server_error_retried_with_backoff(monkeypatch):
     with ChatServer(lambda body, n: (400, None, 0)) as server:  # a client error is not retried
         (failure,) = _teacher(server.url, monkeypatch, max_retries=2).label(_snaps(1))
     assert isinstance(failure, LabelFailure) and len(server.requests) == 1
+
+
+def _dead_url():
+    import socket
+
+    with socket.socket() as sock:  # a port that was free a moment ago: nothing listens there
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    return f"http://127.0.0.1:{port}/v1"
+
+
+def test_an_endpoint_where_nothing_listens_is_fatal_at_the_first_request(monkeypatch):
+    from sb3_guider.guidance.llm import LLMEndpointError
+
+    url = _dead_url()
+    teacher = _teacher(url, monkeypatch, max_retries=1, n_samples=5)
+    with pytest.raises(LLMEndpointError, match=f"cannot reach the LLM endpoint {url} .*Connect.*after 2 attempts"):
+        teacher.label(_snaps(10))
+
+
+def test_once_the_endpoint_answered_a_connection_error_is_a_failure_of_that_snapshot(monkeypatch):
+    with ChatServer(lambda body, n: (200, GOOD, 0)) as server:
+        teacher = _teacher(server.url, monkeypatch, max_retries=0)
+        (label,) = teacher.label(_snaps(1))
+    assert isinstance(label, Label)
+    (failure,) = teacher.label(_snaps(1))  # the server is gone now
+    assert isinstance(failure, LabelFailure) and failure.error.startswith("APIConnectionError")
