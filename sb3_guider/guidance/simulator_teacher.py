@@ -30,6 +30,7 @@ import numpy as np
 
 from guider_envs import BatchedWorld, ScenarioConfig
 from sb3_guider.guidance.teacher import Label, action_name
+from sb3_guider.guidance.veto import SafetyVeto
 
 SIMULATOR_TEACHER_VERSION = "simulator-v1"
 _KEEP = 4  # zero acceleration, straight
@@ -260,6 +261,8 @@ def collect_privileged_labels(
     max_steps: int = 360,
     seed: int = 0,
     progress: bool = False,
+    veto_risk: Any = None,
+    veto_threshold: float = 0.5,
 ) -> dict[str, np.ndarray]:
     """
     Drive ``behaviour`` through ``scenarios`` and label every active robot's state with the simulator teacher.
@@ -282,6 +285,10 @@ def collect_privileged_labels(
     :param max_steps: Episode cap.
     :param seed: Master seed (training range: scenarios, exploration).
     :param progress: Show a tqdm bar.
+    :param veto_risk: The collision risk the vetoed worlds act on (a :class:`~sb3_guider.guidance.veto.CollisionRisk`,
+        e.g. the previous round's PGM safety head: DAgger rounds then see the states of the deployed, vetoed policy);
+        default the teacher's own ``doomed`` flags.
+    :param veto_threshold: Probability above which ``veto_risk`` vetoes an action.
     :return: Arrays :data:`LABEL_ARRAYS`: ``obs (n, 39)``, ``actions (n,)``, ``confidences (n,)``,
         ``coarse_confidences (n,)``, ``risk (n, 9)``, ``doomed (n, 9)``, ``robots (n,)`` (robots in the world) and
         ``stage (n,)`` (index of the scenario config).
@@ -339,8 +346,12 @@ def collect_privileged_labels(
             if bar is not None:
                 bar.update(keep)
             flat = obs[w_idx, r_idx].astype(np.float32)
-            doomed = labels.doomed[w_idx, r_idx]
-            allowed = np.where((doomed < 0.5).any(axis=1, keepdims=True), doomed < 0.5, True)  # (E, 9)
+            if veto_risk is None:
+                probability, threshold = labels.doomed[w_idx, r_idx], 0.5  # (E, 9)
+            else:
+                probability = np.asarray(veto_risk.collision_probability(flat), dtype=np.float64)
+                threshold = veto_threshold
+            allowed = SafetyVeto.allowed_actions(probability, threshold)  # (E, 9), as the deployed veto
             if policy is not None:
                 with th.no_grad():
                     q = policy.q_values(th.as_tensor(flat), deterministic=True, alpha=alpha).numpy()  # (E, 9)

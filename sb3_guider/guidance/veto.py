@@ -113,11 +113,16 @@ class SafetyVeto:
         if callable(bind):
             bind(world)
 
-    def allowed(self, probability: np.ndarray) -> np.ndarray:
-        """``(n, 9)`` actions left after the veto: those under the threshold, else the least risky ones."""
-        safe = probability <= self.threshold
+    @staticmethod
+    def allowed_actions(probability: np.ndarray, threshold: float) -> np.ndarray:
+        """``(n, 9)`` actions left after a veto at ``threshold``: those at or under it, else the least risky ones."""
+        safe = probability <= threshold
         least = probability <= probability.min(axis=1, keepdims=True)
         return np.where(safe.any(axis=1, keepdims=True), safe, least)
+
+    def allowed(self, probability: np.ndarray) -> np.ndarray:
+        """``(n, 9)`` actions left after this veto."""
+        return self.allowed_actions(probability, self.threshold)
 
     def __call__(self, obs: th.Tensor, q_values: th.Tensor) -> th.Tensor:
         """Values with the vetoed actions at ``-inf``; ``obs (n, 39)``, ``q_values (n, 9)``."""

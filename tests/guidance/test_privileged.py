@@ -1,0 +1,63 @@
+"""Distillation from the simulator teacher in DAgger rounds: files, resume, the safety head, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from guider_envs import ScenarioConfig
+from sb3_guider import IQN, MultiRobotReplayBuffer, MultiRobotVecEnv
+from sb3_guider.cli import main
+from sb3_guider.guidance import PolicyGuidanceModel
+from sb3_guider.guidance.privileged import PrivilegedDistillConfig, distill_privileged
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> str:
+    venv = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3, n_obstacles=2, n_vortices=2), n_worlds=2, seed=0)
+    model = IQN("MultiRobotPolicy", venv, replay_buffer_class=MultiRobotReplayBuffer, learning_starts=100, seed=0)
+    model.learn(200)
+    path = tmp_path_factory.mktemp("ckpt") / "iqn.zip"
+    model.save(path)
+    return str(path)
+
+
+def test_rounds_write_their_files_and_a_rerun_skips_them(tmp_path, checkpoint):
+    scenarios = [ScenarioConfig(n_robots=3, n_obstacles=3, n_vortices=2, min_start_goal=20.0)]
+    config = PrivilegedDistillConfig(rounds=2, states_per_round=120, epochs=2, pgm={"d_model": 16, "n_heads": 2})
+    lines: list[str] = []
+    report = distill_privileged(tmp_path, checkpoint, config, scenarios, progress=False, log=lines.append)
+    for name in ("labels_0.npz", "labels_1.npz", "heldout_1.npz", "pgm_0.pt", "pgm_1.pt", "pgm.pt", "reliability.png"):
+        assert (tmp_path / name).is_file(), name
+    assert set(report["safety_by_round"]) == {"0", "1"}
+    assert 0.0 <= report["safety"]["brier"] <= 1.0
+    assert PolicyGuidanceModel.load(tmp_path / "pgm.pt").safety_head is not None
+    stages = json.loads((tmp_path / "stages.json").read_text())
+    assert stages["train-1"]["n_train"] == 240  # round 1 trains on the union of both rounds
+    with np.load(tmp_path / "labels_1.npz") as labels:
+        assert labels["doomed"].shape == (120, 9)
+
+    lines.clear()
+    distill_privileged(tmp_path, checkpoint, config, scenarios, progress=False, log=lines.append)
+    assert all("skipped" in line for line in lines) and len(lines) == 5
+
+    lines.clear()  # more epochs: round 0's collection stands; round 1 collects again, under the new round-0 veto
+    distill_privileged(tmp_path, checkpoint, config.__class__(**{**config.__dict__, "epochs": 3}), scenarios,
+                       progress=False, log=lines.append)  # fmt: skip
+    ran = [line.split(":")[0].split()[-1] for line in lines if "running" in line]
+    assert ran == ["train-0", "collect-1", "train-1", "validate"]
+
+
+def test_bad_settings_are_refused(tmp_path, checkpoint):
+    with pytest.raises(ValueError, match="rounds"):
+        PrivilegedDistillConfig(rounds=0)
+    with pytest.raises(ValueError, match="behaviour"):
+        distill_privileged(tmp_path, str(tmp_path / "nope.zip"), PrivilegedDistillConfig())
+
+
+def test_cli_needs_an_iqn_behaviour(tmp_path, capsys):
+    code = main(["distill", "--teacher", "simulator", "--behaviour", "iapf", "--out", str(tmp_path)])
+    assert code == 2
+    assert "IQN checkpoint" in capsys.readouterr().err
