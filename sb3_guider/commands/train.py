@@ -12,7 +12,9 @@ kept: ~300 MB each at the reference buffer size). Rerunning the same command (a 
 loads the newest complete checkpoint and its buffer, restores the clock and continues with
 ``learn(remaining, reset_num_timesteps=False)``. The worlds are rebuilt at the restored stage with a fresh scenario
 stream, and the episodes in flight at the checkpoint are lost (as with any SB3 checkpoint); a resumed run is
-therefore not bit-identical to an uninterrupted one. ``DIR/run.json`` records the run's configuration, and resuming
+therefore not bit-identical to an uninterrupted one. The clock JSON also holds the learning curve's state (its
+cumulative counts and the episodes since its last row), so ``curve.csv`` goes on with the counts of an
+uninterrupted run, its rows at the same steps. ``DIR/run.json`` records the run's configuration, and resuming
 with a different one is refused.
 
 Presets (``--config``, ``zoo_configs/train/*.yml``): a flat YAML mapping of the algorithm's constructor arguments,
@@ -239,22 +241,35 @@ class CurriculumClockCallback(BaseCallback):
     Write the curriculum clock next to each checkpoint of a ``CheckpointCallback`` with the same ``save_freq``.
 
     Put it *after* the ``CheckpointCallback`` in the list: the JSON is then written after the model and the buffer,
-    and its presence marks the checkpoint complete.
+    and its presence marks the checkpoint complete. With ``curve`` (put it after that callback too) the JSON also
+    holds the learning curve's accumulated state, so a resumed run counts the episodes an uninterrupted one counts.
 
     :param venv: The training :class:`~sb3_guider.MultiRobotVecEnv`.
     :param save_freq: Calls between checkpoints (the ``CheckpointCallback``'s).
     :param save_path: The checkpoint folder.
     :param keep_buffers: Replay buffers kept (the newest ones; ``0`` keeps all). A full buffer is ~300 MB and there
         is one per checkpoint, so older ones are deleted; their model zips stay (for evaluation, not for resuming).
+    :param curve: The run's :class:`~sb3_guider.common.callbacks.LearningCurveCallback`, whose state goes into the
+        JSON (``"curve"``).
     """
 
-    def __init__(self, venv: Any, save_freq: int, save_path: str | Path, keep_buffers: int = 1) -> None:
+    def __init__(
+        self,
+        venv: Any,
+        save_freq: int,
+        save_path: str | Path,
+        keep_buffers: int = 1,
+        curve: LearningCurveCallback | None = None,
+    ) -> None:
         super().__init__()
         self.venv, self.save_freq, self.save_path, self.keep_buffers = venv, save_freq, Path(save_path), keep_buffers
+        self.curve = curve
 
     def _on_step(self) -> bool:
         if self.n_calls % self.save_freq == 0:
-            write_clock(self.save_path / f"rl_model_clock_{self.num_timesteps}_steps.json", self.num_timesteps, self.venv)
+            extra = {"curve": self.curve.state_dict()} if self.curve is not None else {}
+            path = self.save_path / f"rl_model_clock_{self.num_timesteps}_steps.json"
+            write_clock(path, self.num_timesteps, self.venv, extra)
             if self.keep_buffers > 0:
                 buffers = sorted(self.save_path.glob("rl_model_replay_buffer_*_steps.pkl"), key=_steps_of, reverse=True)
                 for old in buffers[self.keep_buffers :]:
@@ -267,15 +282,15 @@ def _steps_of(path: Path) -> int:
     return int(match.group(1)) if match else -1
 
 
-def write_clock(path: Path, num_timesteps: int, venv: Any) -> None:
-    """Atomically write ``{"num_timesteps", "joint_steps"}`` to ``path``."""
+def write_clock(path: Path, num_timesteps: int, venv: Any, extra: dict[str, Any] | None = None) -> None:
+    """Atomically write ``{"num_timesteps", "joint_steps", **extra}`` to ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"num_timesteps": int(num_timesteps), "joint_steps": int(venv.joint_steps)}))
+    tmp.write_text(json.dumps({"num_timesteps": int(num_timesteps), "joint_steps": int(venv.joint_steps), **(extra or {})}))
     os.replace(tmp, path)
 
 
-def newest_checkpoint(folder: Path) -> tuple[Path, Path, dict[str, int]] | None:
+def newest_checkpoint(folder: Path) -> tuple[Path, Path, dict[str, Any]] | None:
     """
     The newest complete checkpoint in ``folder``: model, replay buffer and clock JSON all present.
 
@@ -443,8 +458,10 @@ def _run_resolved(args: argparse.Namespace, config: dict[str, Any]) -> dict[str,
     checkpoints = out / "checkpoints"
     latest = newest_checkpoint(checkpoints)
     resumed_from = None
+    curve_state = None  # the learning curve's counts at the checkpoint (absent in checkpoints of older versions)
     if latest is not None:
         model_path, buffer_path, clock = latest
+        curve_state = clock.get("curve")
         venv.joint_steps = clock["joint_steps"]  # before the reset in learn(): the worlds are built at this stage
         model = algorithm_class(args.algo).load(model_path, env=venv, device=args.device, tensorboard_log=args.tensorboard)
         model.load_replay_buffer(buffer_path)
@@ -466,7 +483,7 @@ def _run_resolved(args: argparse.Namespace, config: dict[str, Any]) -> dict[str,
     if remaining > 0:
         model.learn(
             remaining,
-            callback=_callbacks(args, config, venv, checkpoints),
+            callback=_callbacks(args, config, venv, checkpoints, curve_state),
             reset_num_timesteps=resumed_from is None,
             tb_log_name=tb_log_name(args.algo, config["guidance"] is not None),
             log_interval=args.log_interval,
@@ -491,17 +508,22 @@ def tb_log_name(algo: str, guided: bool) -> str:
     return f"PGM-{algo.upper()}" if guided else algo.upper()
 
 
-def _callbacks(args: argparse.Namespace, config: dict[str, Any], venv: Any, checkpoints: Path) -> list[BaseCallback]:
+def _callbacks(
+    args: argparse.Namespace,
+    config: dict[str, Any],
+    venv: Any,
+    checkpoints: Path,
+    curve_state: dict[str, Any] | None = None,
+) -> list[BaseCallback]:
     from stable_baselines3.common.callbacks import CheckpointCallback
 
     # CheckpointCallback counts calls (VecEnv steps): convert the slot-step period
     save_freq = max(args.checkpoint_every // config["n_slots"], 1)
+    curve = LearningCurveCallback(Path(args.out) / "curve.csv", args.curve_every, resume_state=curve_state)
     callbacks: list[BaseCallback] = [
         CheckpointCallback(save_freq, str(checkpoints), save_replay_buffer=True, verbose=args.verbose),
-        CurriculumClockCallback(
-            venv, save_freq, checkpoints, args.keep_buffers
-        ),  # after the checkpoint: its JSON marks it complete
-        LearningCurveCallback(Path(args.out) / "curve.csv", args.curve_every),
+        curve,  # before the clock, which saves its state: with this step's episodes, as an uninterrupted run has them
+        CurriculumClockCallback(venv, save_freq, checkpoints, args.keep_buffers, curve),  # its JSON marks it complete
         # last: the bar, and the final log dump (TensorBoard scalars even for a run shorter than --log-interval)
         TrainingProgressCallback(bar=not getattr(args, "no_progress", False), desc=f"train {Path(args.out).name}"),
     ]

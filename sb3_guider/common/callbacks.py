@@ -35,31 +35,57 @@ class LearningCurveCallback(BaseCallback):
     episodes finished since the previous row, against both step counters. This is the data of the paper's training
     curves (Fig. 4: mean reward and cumulative successes over the curriculum; Fig. 6: the same per ``P_thres``).
 
+    Rows fall on multiples of ``log_every`` VecEnv steps of the whole run (``num_timesteps // n_envs``), so a resumed
+    run writes its rows where an uninterrupted one would.
+
     Resuming: when the file exists at the start of training, rows after the model's ``num_timesteps`` (written after
-    the checkpoint being resumed from) are dropped and the cumulative counts go on from the last row kept.
+    the checkpoint being resumed from) are dropped. With ``resume_state`` (what :meth:`state_dict` gave at that
+    checkpoint: the cumulative counts and the episodes finished since the last row) the counts go on exactly as in
+    an uninterrupted run; without it (an older checkpoint) they go on from the last row kept, and the episodes
+    between that row and the checkpoint are not counted.
 
     :param path: The CSV file.
-    :param log_every: VecEnv steps (calls) between rows.
+    :param log_every: VecEnv steps between rows.
+    :param resume_state: :meth:`state_dict` of the run being resumed, taken at the checkpoint it resumes from.
     """
 
-    def __init__(self, path: str | os.PathLike[str], log_every: int = 1000) -> None:
+    def __init__(
+        self, path: str | os.PathLike[str], log_every: int = 1000, resume_state: dict[str, Any] | None = None
+    ) -> None:
         super().__init__()
         if log_every < 1:
             raise ValueError(f"log_every must be >= 1, got {log_every}")
         self.path, self.log_every = Path(path), log_every
+        self.resume_state = resume_state
         self._totals = {"episodes": 0, "successes": 0, "collisions": 0}
         self._window: list[tuple[float, bool, bool]] = []  # (reward, success, collided) since the last row
 
+    def state_dict(self) -> dict[str, Any]:
+        """The accumulated state (JSON-able), to be saved with a checkpoint taken after this step's :meth:`on_step`."""
+        return {
+            "num_timesteps": int(self.num_timesteps),
+            "totals": dict(self._totals),
+            "window": [[reward, success, collided] for reward, success, collided in self._window],
+        }
+
     def _on_training_start(self) -> None:
         kept = restart_csv(self.path, CURVE_COLUMNS, "learning-curve", self.num_timesteps)
-        if kept:
+        state = self.resume_state
+        if state is not None and self.num_timesteps > 0:
+            if int(state["num_timesteps"]) != self.num_timesteps:
+                raise ValueError(
+                    f"the learning-curve state is of timestep {state['num_timesteps']}, the model is at {self.num_timesteps}"
+                )
+            self._totals = {key: int(state["totals"][key]) for key in self._totals}
+            self._window = [(float(r), bool(s), bool(c)) for r, s, c in state["window"]]
+        elif kept:
             self._totals = {key: int(kept[-1][key]) for key in self._totals}
 
     def _on_step(self) -> bool:
         for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
             if done and "episode" in info:
                 self._window.append((float(info["episode"]["r"]), bool(info.get("is_success")), bool(info.get("collided"))))
-        if self.n_calls % self.log_every == 0:
+        if (self.num_timesteps // self.training_env.num_envs) % self.log_every == 0:
             self._write_row()
         return True
 

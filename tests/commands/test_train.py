@@ -54,7 +54,11 @@ def test_train_writes_checkpoints_and_resumes_from_the_newest(tmp_path, preset, 
     assert (out / "final_model.zip").is_file() and (out / "run.json").is_file()
     model, buffer, clock = newest_checkpoint(out / "checkpoints")
     assert model.name == "rl_model_420_steps.zip" and buffer.is_file()
-    assert clock == {"num_timesteps": 420, "joint_steps": first["joint_steps"]} and first["stage"] == 1
+    assert {k: clock[k] for k in ("num_timesteps", "joint_steps")} == {
+        "num_timesteps": 420,
+        "joint_steps": first["joint_steps"],
+    }
+    assert first["stage"] == 1 and clock["curve"]["num_timesteps"] == 420  # the curve's state at the checkpoint
 
     first_curve = read_curve(out / "curve.csv")
     assert [row["num_timesteps"] for row in first_curve] == [105.0 * k for k in range(1, 5)]
@@ -237,3 +241,33 @@ def test_train_shows_a_bar_and_a_short_run_still_writes_tensorboard_scalars(tmp_
     assert sorted(p.name for p in tb.iterdir()) == ["IQN_1", "PGM-IQN_1"]  # a guided run is told apart
     for run in ("IQN_1", "PGM-IQN_1"):
         assert {"train/loss", "rollout/exploration_rate"} <= _scalar_tags(tb / run)
+
+
+def test_a_resumed_run_counts_the_episodes_of_an_uninterrupted_one(tmp_path, preset, capsys, monkeypatch):
+    from sb3_guider import MultiRobotVecEnv
+    from sb3_guider.commands import train
+
+    # Episodes of 2 steps (the cap; nobody arrives 30 m away in 2 steps): every world ends all its robots' episodes
+    # every second VecEnv step whatever the actions, so the counts do not depend on what the policy does.
+    def two_step_worlds(env, n_slots, stage_steps, seed):
+        return MultiRobotVecEnv(
+            env, curriculum=paper_curriculum(currents=False, stage_steps=stage_steps), n_slots=n_slots, seed=seed, max_steps=2
+        )
+
+    monkeypatch.setattr(train, "curriculum_vec_env", two_step_worlds)
+
+    def run(out, timesteps):
+        args = ["train", "--env", "terrestrial", "--out", str(out), "--config", str(preset), "--stage-steps", "1000000"]
+        code = main(
+            [*args, "--checkpoint-every", "420", "--curve-every", "30", "--timesteps", str(timesteps), "--no-progress"]
+        )
+        assert code == 0, capsys.readouterr().err
+        return read_curve(out / "curve.csv")
+
+    whole = run(tmp_path / "whole", 840)  # 40 VecEnv steps of 21 slots, rows at steps 30 and 40
+    assert [(r["num_timesteps"], r["episodes"]) for r in whole] == [(630, 21 * 15), (840, 21 * 20)]
+    # Stopped after step 25 (its checkpoint at step 20, no curve row before): the rerun resumes from step 20
+    stopped = run(tmp_path / "resumed", 525)
+    assert [r["num_timesteps"] for r in stopped] == [525]  # only the end-of-training row, after the checkpoint
+    resumed = run(tmp_path / "resumed", 840)
+    assert [(r["num_timesteps"], r["episodes"]) for r in resumed] == [(r["num_timesteps"], r["episodes"]) for r in whole]
