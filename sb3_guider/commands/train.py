@@ -29,7 +29,11 @@ import inspect
 import json
 import math
 import os
+import pickle
 import re
+import warnings
+import zipfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -290,20 +294,68 @@ def write_clock(path: Path, num_timesteps: int, venv: Any, extra: dict[str, Any]
     os.replace(tmp, path)
 
 
+def complete_checkpoints(folder: Path) -> Iterator[tuple[Path, Path, dict[str, Any]]]:
+    """
+    The complete checkpoints in ``folder``, newest first: model, replay buffer and clock JSON all present.
+
+    :return: ``(model zip, buffer pkl, clock)`` of each.
+    """
+    if not folder.is_dir():
+        return
+    found = sorted(((int(m.group(1)), p) for p in folder.iterdir() if (m := CHECKPOINT.search(p.name))), reverse=True)
+    for steps, model in found:
+        buffer = folder / f"rl_model_replay_buffer_{steps}_steps.pkl"
+        clock = folder / f"rl_model_clock_{steps}_steps.json"
+        if buffer.is_file() and clock.is_file():
+            yield model, buffer, json.loads(clock.read_text())
+
+
 def newest_checkpoint(folder: Path) -> tuple[Path, Path, dict[str, Any]] | None:
     """
     The newest complete checkpoint in ``folder``: model, replay buffer and clock JSON all present.
 
     :return: ``(model zip, buffer pkl, clock)`` or ``None``.
     """
-    if not folder.is_dir():
-        return None
-    found = sorted(((int(m.group(1)), p) for p in folder.iterdir() if (m := CHECKPOINT.search(p.name))), reverse=True)
-    for steps, model in found:
-        buffer = folder / f"rl_model_replay_buffer_{steps}_steps.pkl"
-        clock = folder / f"rl_model_clock_{steps}_steps.json"
-        if buffer.is_file() and clock.is_file():
-            return model, buffer, json.loads(clock.read_text())
+    return next(complete_checkpoints(folder), None)
+
+
+#: What loading a damaged (truncated) checkpoint zip or buffer pickle raises (SB3 turns a bad zip into a ValueError).
+DAMAGED_FILE_ERRORS = (zipfile.BadZipFile, EOFError, pickle.UnpicklingError, OSError, RuntimeError, ValueError)
+
+
+def load_newest_checkpoint(
+    folder: Path, load_model: Callable[[Path], Any], load_buffer: Callable[[Any, Path], None]
+) -> tuple[Any, Path, dict[str, Any]] | None:
+    """
+    Load the newest complete checkpoint that loads: a damaged one (a zip or a buffer cut short by a crash or a full
+    disk, although its clock JSON was written) is skipped with a warning naming the bad file, for the one before it.
+
+    :param load_model: ``load_model(model zip)`` -> the model.
+    :param load_buffer: ``load_buffer(model, buffer pkl)`` loads the replay buffer into the model.
+    :return: ``(model, model zip, clock)`` or ``None`` when there is no complete checkpoint.
+    :raises ValueError: When there are complete checkpoints and none of them loads (the run does not start over).
+    """
+    damaged = []
+    for model_path, buffer_path, clock in complete_checkpoints(folder):
+        path = model_path
+        try:
+            model = load_model(model_path)
+            path = buffer_path
+            load_buffer(model, buffer_path)
+            return model, model_path, clock
+        except DAMAGED_FILE_ERRORS as error:
+            reason = f"{type(error).__name__}: {error}"
+            damaged.append(f"{path.name} ({reason})")
+            warnings.warn(
+                f"checkpoint file {path} cannot be loaded ({reason}): it is damaged (cut short?); trying the "
+                "previous complete checkpoint",
+                stacklevel=2,
+            )
+    if damaged:
+        raise ValueError(
+            f"no checkpoint in {folder} can be loaded: {'; '.join(damaged)}. The older checkpoints have no replay "
+            "buffer unless --keep-buffers kept it; to start the run over, move the folder away"
+        )
     return None
 
 
@@ -456,15 +508,17 @@ def _run_resolved(args: argparse.Namespace, config: dict[str, Any]) -> dict[str,
     venv = curriculum_vec_env(args.env, n_slots, config["stage_steps"], args.seed)
     curriculum = venv.curriculum
     checkpoints = out / "checkpoints"
-    latest = newest_checkpoint(checkpoints)
+
+    def load_model(path: Path) -> Any:
+        return algorithm_class(args.algo).load(path, env=venv, device=args.device, tensorboard_log=args.tensorboard)
+
+    latest = load_newest_checkpoint(checkpoints, load_model, lambda model, path: model.load_replay_buffer(path))
     resumed_from = None
     curve_state = None  # the learning curve's counts at the checkpoint (absent in checkpoints of older versions)
     if latest is not None:
-        model_path, buffer_path, clock = latest
+        model, model_path, clock = latest
         curve_state = clock.get("curve")
         venv.joint_steps = clock["joint_steps"]  # before the reset in learn(): the worlds are built at this stage
-        model = algorithm_class(args.algo).load(model_path, env=venv, device=args.device, tensorboard_log=args.tensorboard)
-        model.load_replay_buffer(buffer_path)
         resumed_from = str(model_path)
         print(f"[train] resuming from {model_path} ({model.num_timesteps} timesteps, {venv.joint_steps} joint world steps)")
     else:

@@ -10,7 +10,8 @@ process. A unit's key hashes the method spec with the files its arguments name (
 content, not path (retrained or re-evolved files are evaluated again; a moved run folder is not), the world, the
 condition's parameters and the chunk's seeds; a rerun skips the units whose key is already in the file, so an
 interrupted run continues where it stopped, and a run with more methods or seeds reuses the units it shares with an
-earlier one. A truncated last line (a crash while writing) is ignored.
+earlier one. A truncated line (a crash while writing) is dropped from the file by the next ``evaluate`` on it (with
+one warning) and its unit runs again.
 """
 
 from __future__ import annotations
@@ -245,24 +246,44 @@ def work_units(specs: Sequence[MethodSpec], protocol: Protocol, chunk_size: int 
     ]
 
 
-def read_results(path: str | os.PathLike[str]) -> dict[str, list[EpisodeRecord]]:
+def read_results(path: str | os.PathLike[str], repair: bool = False) -> dict[str, list[EpisodeRecord]]:
     """
     The finished units of a results file, by key (a later line with the same key wins).
 
     :param path: ``<out>/results.jsonl``; a missing file gives ``{}``.
+    :param repair: Drop the lines that are not JSON (a write cut short by a crash) from the file, atomically, with one
+        warning; the next read is then silent. (``evaluate`` does this before it appends; readers only warn.)
     """
     path = Path(path)
     done: dict[str, list[EpisodeRecord]] = {}
     if not path.exists():
         return done
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    lines = path.read_text().splitlines(keepends=True)
+    cut: list[int] = []  # indices of lines cut short
+    for number, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
             entry = json.loads(line)
+        except json.JSONDecodeError as error:
+            cut.append(number - 1)
+            if not repair:
+                warnings.warn(f"{path}:{number}: ignoring an unreadable line (interrupted write?): {error}", stacklevel=2)
+            continue
+        try:
             done[entry["key"]] = [EpisodeRecord.from_dict(e) for e in entry["episodes"]]
-        except (json.JSONDecodeError, KeyError, TypeError) as error:
-            warnings.warn(f"{path}:{number}: ignoring an unreadable line (interrupted write?): {error}")
+        except (KeyError, TypeError) as error:
+            warnings.warn(f"{path}:{number}: ignoring a line that is not a unit's results: {error!r}", stacklevel=2)
+    if repair and cut:
+        kept = [line if line.endswith("\n") else line + "\n" for i, line in enumerate(lines) if i not in set(cut)]
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, path)  # atomic: the old file or the new one, never half of one
+        numbers = ", ".join(str(i + 1) for i in cut)
+        warnings.warn(
+            f"{path}: dropped {len(cut)} line(s) cut short by an interrupted write (line {numbers}); their units run again",
+            stacklevel=2,
+        )
     return done
 
 
@@ -440,7 +461,7 @@ def evaluate(
     if out is not None:
         Path(out).mkdir(parents=True, exist_ok=True)
         results_path = Path(out) / RESULTS_FILE
-        done = read_results(results_path)
+        done = read_results(results_path, repair=True)
     wanted = {unit.key for unit in units}
     missing = [unit for unit in units if unit.key not in done]
     to_run = missing if max_units is None else missing[: max(max_units, 0)]

@@ -271,3 +271,23 @@ def test_a_resumed_run_counts_the_episodes_of_an_uninterrupted_one(tmp_path, pre
     assert [r["num_timesteps"] for r in stopped] == [525]  # only the end-of-training row, after the checkpoint
     resumed = run(tmp_path / "resumed", 840)
     assert [(r["num_timesteps"], r["episodes"]) for r in resumed] == [(r["num_timesteps"], r["episodes"]) for r in whole]
+
+
+@pytest.mark.parametrize("damaged", ["rl_model_210_steps.zip", "rl_model_replay_buffer_210_steps.pkl"])
+def test_a_truncated_newest_checkpoint_falls_back_to_the_previous_complete_one(tmp_path, preset, capsys, damaged):
+    out = tmp_path / "run"
+    code, _ = _train(out, preset, capsys, "--timesteps", "210", "--keep-buffers", "0")
+    assert code == 0
+    path = out / "checkpoints" / damaged
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # cut short; its clock JSON is there
+    with pytest.warns(UserWarning, match=f"checkpoint file {path} cannot be loaded .*trying the previous") as caught:
+        code, resumed = _train(out, preset, capsys, "--timesteps", "315", "--keep-buffers", "0")
+    assert code == 0 and resumed["resumed_from"].endswith("rl_model_105_steps.zip") and resumed["num_timesteps"] == 315
+    assert len([w for w in caught if "cannot be loaded" in str(w.message)]) == 1
+    # with nothing older to fall back to, the error names the damaged files (and does not start over)
+    for older in (out / "checkpoints").glob("rl_model_replay_buffer_*_steps.pkl"):
+        older.write_bytes(b"")
+    with pytest.warns(UserWarning, match="cannot be loaded"):
+        code, err = _train(out, preset, capsys, "--timesteps", "420", "--keep-buffers", "0")
+    assert code == 2 and "no checkpoint in" in err
+    assert "rl_model_replay_buffer_315_steps.pkl (" in err and "rl_model_replay_buffer_105_steps.pkl (" in err

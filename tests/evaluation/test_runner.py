@@ -1,6 +1,7 @@
 import dataclasses
 import hashlib
 import json
+import warnings
 
 import pytest
 
@@ -60,16 +61,20 @@ def test_resume_after_an_interrupted_run_repeats_no_work(tmp_path):
         handle.write('{"key": "cut off in the mid')  # a crash while writing leaves a partial line
 
     helpers.CALLS.clear()
-    with pytest.warns(UserWarning, match="ignoring an unreadable line"):
+    with pytest.warns(UserWarning, match=r"results.jsonl: dropped 1 line\(s\) cut short .*\(line 4\)") as caught:
         resumed = evaluate([spec], protocol, out=tmp_path, chunk_size=2, progress=False)
+    assert len([w for w in caught if RESULTS_FILE in str(w.message)]) == 1  # one warning, not one per reader
     assert resumed.complete and len(helpers.CALLS) == 1  # only the missing unit ran
+    lines = (tmp_path / RESULTS_FILE).read_text().splitlines()
+    assert len(lines) == 4 and all(json.loads(line)["key"] for line in lines)  # the cut line is gone from the file
 
     helpers.CALLS.clear()
-    with pytest.warns(UserWarning, match="unreadable line"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         again = evaluate([spec], protocol, out=tmp_path, chunk_size=2, progress=False)
-    assert helpers.CALLS == []  # everything was there
-    with pytest.warns(UserWarning, match="unreadable line"):
         assert len(read_results(tmp_path / RESULTS_FILE)) == 4
+    assert not [w for w in caught if RESULTS_FILE in str(w.message)]  # reruns are silent
+    assert helpers.CALLS == []  # everything was there
 
     clean = evaluate([spec], protocol, out=tmp_path / "clean", chunk_size=2, progress=False)
     assert without_timing(resumed) == without_timing(clean) == without_timing(again)
