@@ -61,6 +61,13 @@ def test_shipped_names_work_from_any_folder(tmp_path, monkeypatch):
         load_protocol("nope")
     (tmp_path / "mine.yml").write_text((config_root() / "eval" / "quick.yml").read_text())
     assert load_protocol("mine.yml").name  # an explicit file still wins
+    from sb3_guider.commands.train import load_preset
+    from sb3_guider.commands.tune import load_tune_preset
+
+    assert load_preset("quick", "iqn") == load_preset(config_root() / "train" / "quick.yml", "iqn")
+    assert load_tune_preset("quick").n_timesteps == load_tune_preset(config_root() / "tune" / "quick.yml").n_timesteps
+    with pytest.raises(ValueError, match=r"no preset file 'nope' \(shipped: iqn_maritime, iqn_terrestrial, quick\)"):
+        load_preset("nope", "iqn")
 
 
 def test_install_requires_are_ranges_and_ci_pins_are_constraints():

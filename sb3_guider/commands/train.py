@@ -41,6 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_guider.commands import file_digest
 from sb3_guider.common.callbacks import LearningCurveCallback, TrainingProgressCallback
+from sb3_guider.common.resources import shipped, shipped_names
 
 #: Preset keys that configure the run rather than the algorithm.
 RUN_KEYS = ("n_timesteps", "n_slots", "stage_steps")
@@ -74,7 +75,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         "n_timesteps. Rerun with a larger value to continue a run",
     )
     parser.add_argument("--out", required=True, help="run folder (checkpoints/, final_model.zip, run.json)")
-    parser.add_argument("--config", default=None, help="YAML preset, e.g. zoo_configs/train/iqn_maritime.yml")
+    parser.add_argument(
+        "--config", default=None, help="YAML preset, or a shipped one's name (quick, iqn_maritime, iqn_terrestrial)"
+    )
     parser.add_argument("--n-slots", type=int, default=None, help="VecEnv slots (default 21, a multiple of 3, 5 and 7)")
     parser.add_argument("--stage-steps", type=int, default=None, help="joint world steps per curriculum stage (default 0.5 M)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the algorithm and of the scenarios")
@@ -156,7 +159,7 @@ def load_preset(path: str | os.PathLike[str] | None, algo: str) -> tuple[dict[st
     """
     Read and check a YAML preset.
 
-    :param path: The file (``None``: no preset).
+    :param path: The file, or the name of a shipped preset (``quick``); ``None``: no preset.
     :param algo: ``"iqn"`` or ``"ieqn"`` (the valid keys are its constructor's arguments).
     :return: ``(run settings, hyperparameters)``.
     """
@@ -165,8 +168,10 @@ def load_preset(path: str | os.PathLike[str] | None, algo: str) -> tuple[dict[st
     import yaml
 
     file = Path(path)
+    if not file.is_file() and not file.suffix and str(file) == file.name and shipped("train", f"{file}.yml").is_file():
+        file = shipped("train", f"{file}.yml")  # a shipped preset's name (quick, iqn_maritime, ...), from any folder
     if not file.is_file():
-        raise ValueError(f"--config: no preset file {str(file)!r}")
+        raise ValueError(f"--config: no preset file {str(file)!r} (shipped: {', '.join(shipped_names('train'))})")
     try:
         data = yaml.safe_load(file.read_text()) or {}
     except yaml.YAMLError as error:

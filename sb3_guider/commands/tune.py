@@ -68,6 +68,7 @@ from sb3_guider.commands.train import (
 )
 from sb3_guider.evaluation.seeds import TUNING_HELDOUT_SEEDS, TUNING_SEEDS
 
+from sb3_guider.common.resources import shipped, shipped_names
 if TYPE_CHECKING:
     from optuna.storages import BaseStorage
 
@@ -433,16 +434,24 @@ def _search_space(where: str, raw: Any, hyper: dict[str, Any]) -> tuple[ParamSpe
 
 def load_tune_preset(path: str | os.PathLike[str]) -> TunePreset:
     """
+def _shipped_if_named(file: Path, kind: str) -> Path:
+    """A bare name that is no file here (``quick``) means the shipped preset ``configs/<kind>/quick.yml``."""
+    if file.is_file() or file.suffix or str(file) != file.name:
+        return file
+    candidate = shipped(kind, f"{file.name}.yml")
+    return candidate if candidate.is_file() else file
+
+
     Read and check a tune preset; every error names the file and the key.
 
-    :param path: The YAML file.
+    :param path: The YAML file, or the name of a shipped one (``quick``, ``maritime``).
     """
     import yaml
 
-    file = Path(path)
+    file = _shipped_if_named(Path(path), "tune")
     where = f"--config {file}"
     if not file.is_file():
-        raise ValueError(f"--config: no tune preset {str(file)!r}")
+        raise ValueError(f"--config: no tune preset {str(file)!r} (shipped: {', '.join(shipped_names('tune'))})")
     try:
         data = yaml.safe_load(file.read_text()) or {}
     except yaml.YAMLError as error:
@@ -1147,7 +1156,7 @@ def add_tune_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--config", required=True, help="tune preset, e.g. zoo_configs/tune/maritime.yml")
+    parser.add_argument("--config", required=True, help="tune preset YAML, or a shipped one's name (quick, maritime)")
     parser.add_argument("--pgm", required=True, help="the Policy Guidance Model (guider distill's pgm.pt)")
     parser.add_argument("--out", required=True, help="study folder: trials/NNNN/model.zip, best.json, best.md")
     parser.add_argument(
