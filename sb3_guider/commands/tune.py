@@ -66,9 +66,9 @@ from sb3_guider.commands.train import (
     load_preset,
     timesteps_for,
 )
+from sb3_guider.common.resources import shipped, shipped_names
 from sb3_guider.evaluation.seeds import TUNING_HELDOUT_SEEDS, TUNING_SEEDS
 
-from sb3_guider.common.resources import shipped, shipped_names
 if TYPE_CHECKING:
     from optuna.storages import BaseStorage
 
@@ -432,8 +432,6 @@ def _search_space(where: str, raw: Any, hyper: dict[str, Any]) -> tuple[ParamSpe
     return tuple(specs)
 
 
-def load_tune_preset(path: str | os.PathLike[str]) -> TunePreset:
-    """
 def _shipped_if_named(file: Path, kind: str) -> Path:
     """A bare name that is no file here (``quick``) means the shipped preset ``configs/<kind>/quick.yml``."""
     if file.is_file() or file.suffix or str(file) != file.name:
@@ -442,6 +440,8 @@ def _shipped_if_named(file: Path, kind: str) -> Path:
     return candidate if candidate.is_file() else file
 
 
+def load_tune_preset(path: str | os.PathLike[str]) -> TunePreset:
+    """
     Read and check a tune preset; every error names the file and the key.
 
     :param path: The YAML file, or the name of a shipped one (``quick``, ``maritime``).
