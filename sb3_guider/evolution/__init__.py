@@ -5,6 +5,10 @@
 - :func:`run_evolution` runs the paper's GA (checkpointed, resumable) with an :class:`Operator`
   (:class:`ProgramOperator` by default, :class:`LLMOperator`) and a fitness (``DeploymentFitness`` for Eq. 5 by
   deployment, in :mod:`sb3_guider.evolution.fitness`; ``ToyFitness`` for tests).
+- :mod:`sb3_guider.evolution.search` (issue 25): the low-noise search: the test's mix of conditions with common
+  random numbers on several checkpoints, constants tuned by Optuna per candidate, behaviour-identical programs
+  scored once, the finalists re-scored on held-out scenarios, the paired proof with bootstrap intervals
+  (``python -m sb3_guider.evolution.search {search,prove}``).
 """
 
 from sb3_guider.evolution.ga import (

@@ -7,6 +7,7 @@ evolved function's α in hand-made "predicted collision", "high-risk" and "nomin
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -47,18 +48,32 @@ def table2_situations() -> dict[str, Situation]:
     }
 
 
-def situation_alphas(program: FunctionRisk) -> dict[str, float]:
+def situation_alphas(program: FunctionRisk, uncertainty: float = 0.0) -> dict[str, float]:
     """
     The program's α in each of :func:`table2_situations`.
 
+    A program that reads the rich fields gets the situations' :class:`~sb3_guider.evolution.restricted.RichSituation`
+    views (time to contact and the current from the geometry; ``uncertainty`` and ``quantile_spread`` as given,
+    since hand-made situations have no network).
+
     :param program: A validated ``risk_alpha`` program (:func:`~sb3_guider.evolution.load_validated`).
+    :param uncertainty: ``U(s)`` (and spread) given to rich programs.
     """
-    return {name: round(float(program.fn(s)), 4) for name, s in table2_situations().items()}
+    from sb3_guider.evolution.restricted import enrich_situation
+
+    out = {}
+    for name, s in table2_situations().items():
+        view = enrich_situation(s, uncertainty=uncertainty, quantile_spread=uncertainty) if program.rich else s
+        value = program.safe_call(view)
+        out[name] = math.nan if value is None else round(float(value), 4)
+    return out
 
 
 def per_call_microseconds(program: FunctionRisk, calls: int = 2000) -> float:
     """Mean wall time of one call of a validated program over the Table-2 situations, in microseconds."""
-    situations = list(table2_situations().values())
+    from sb3_guider.evolution.restricted import enrich_situation
+
+    situations = [enrich_situation(s) if program.rich else s for s in table2_situations().values()]
     start = time.perf_counter()
     for i in range(calls):
         program.fn(situations[i % len(situations)])

@@ -265,6 +265,16 @@ def behaviour_signature(source: str, n: int = 300) -> str:
     return hashlib.sha256(",".join(values).encode()).hexdigest()
 
 
+def constant_value(source: str) -> float | None:
+    """The α of a program that returns the same α on the whole behaviour battery (a constant), else ``None``."""
+    global _BATTERY
+    if _BATTERY is None:
+        _BATTERY = random_situations(300, 11)
+    adapter = deploy_unchecked(source)
+    values = {adapter.safe_call(s) for s in _BATTERY}
+    return values.pop() if len(values) == 1 and None not in values else None
+
+
 # ----------------------------------------------------------------------------------------------- constants
 
 
@@ -746,7 +756,7 @@ def run_search(
         seen.add(signature)
         if len(chosen) < finalists:
             chosen[f"evolved:{member.id}"] = (member.source, member.fitness)
-    constants = [i for i in members if i.detail.get("seed") == "constant" or "ALPHA =" in i.source.split("def")[0]]
+    constants = [i for i in members if constant_value(i.source) is not None]
     if constants:
         chosen["best-constant"] = (constants[0].source, constants[0].fitness)
     chosen["ada"] = (ADA_PROGRAM, None)
@@ -766,8 +776,58 @@ def run_search(
         "finalists": finals,
     }
     (folder / "search.json").write_text(dumps(summary))
+    plot_search(str(folder))
     say(f"winner {finals['winner']}; search {search_seconds:.0f} s, total {total_seconds:.0f} s")
     return summary
+
+
+def plot_search(out: str, path: str | None = None) -> str:
+    """
+    The fitness curve of a search folder: best (± its standard error) and mean per generation on the search
+    scenarios, every candidate as a dot, and the finalists' held-out scores at the end.
+
+    :param out: The search folder (``generations.jsonl``, ``search.json`` if finished).
+    :param path: The PNG (default ``<out>/fitness_curve.png``).
+    """
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = Path(out)
+    rows = [json.loads(line) for line in (folder / "generations.jsonl").read_text().splitlines() if line.strip()]
+    figure, axis = plt.subplots(figsize=(6, 3.6))
+    best, se, mean = [], [], []
+    for row in rows:
+        members = row["population"]
+        top = max(members, key=lambda m: m["fitness"])
+        best.append(top["fitness"])
+        se.append(top["metrics"].get("se", 0.0))
+        mean.append(row["fitness"]["mean"])
+        axis.scatter([row["generation"]] * len(members), [m["fitness"] for m in members], s=8, color="grey", alpha=0.5)
+    generations = [row["generation"] for row in rows]
+    axis.errorbar(generations, best, yerr=se, marker="o", capsize=3, label="best (± SE), search scenarios")
+    axis.plot(generations, mean, marker=".", label="mean")
+    summary = folder / "search.json"
+    if summary.exists():
+        finals = json.loads(summary.read_text())["finalists"]["finalists"]
+        x = generations[-1] + 0.6
+        for k, final in enumerate(finals):
+            held = final["heldout"]
+            axis.errorbar([x + 0.08 * k], [held["fitness"]], yerr=[held["se"]], fmt="s", capsize=2, markersize=4)
+            axis.annotate(final["name"].replace("evolved:", ""), (x + 0.08 * k, held["fitness"]), fontsize=6, rotation=60)
+        axis.axvline(generations[-1] + 0.3, color="k", lw=0.5, ls=":")
+        axis.text(x, axis.get_ylim()[0], "held-out", fontsize=7)
+    axis.set_xlabel("generation")
+    axis.set_ylabel("Eq. 5 per episode (mean)")
+    axis.legend(fontsize=7, loc="lower left")
+    figure.tight_layout()
+    target = Path(path) if path else folder / "fitness_curve.png"
+    figure.savefig(target, dpi=110)
+    plt.close(figure)
+    return str(target)
 
 
 def prove(
@@ -852,8 +912,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     search.add_argument("--finalists", type=int, default=3)
     proof = sub.add_parser("prove", help="the evolved program against Ada, the best constant and ART on test scenarios")
     proof.add_argument("--env", choices=["maritime", "terrestrial"], default="maritime")
-    proof.add_argument("--program", required=True)
-    proof.add_argument("--constant", type=float, required=True)
+    proof.add_argument("--program", default=None, help="the evolved program (default: the search's winner)")
+    proof.add_argument("--constant", type=float, default=None, help="default: the search's tuned constant")
+    proof.add_argument("--search", default=None, help="a finished search folder (gives --program and --constant)")
     proof.add_argument("--checkpoints", nargs="+", required=True)
     proof.add_argument("--trials", type=int, default=4)
     proof.add_argument("--out", default=None)
@@ -866,7 +927,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         from pathlib import Path
 
-        result = prove(args.env, Path(args.program).read_text(), args.constant, args.checkpoints, args.trials, args.out)
+        program = Path(args.program).read_text() if args.program else None
+        constant = args.constant
+        if args.search is not None:
+            finals = json.loads((Path(args.search) / "search.json").read_text())["finalists"]
+            by_name = {f["name"]: f for f in finals["finalists"]}
+            program = program or by_name[finals["winner"]]["source"]
+            if constant is None and "best-constant" in by_name:
+                constant = constant_value(by_name["best-constant"]["source"])
+        if program is None or constant is None:
+            parser.error("give --program and --constant, or --search with a finished search")
+        result = prove(args.env, program, float(constant), args.checkpoints, args.trials, args.out)
         print(dumps({"table": result["table"], "evolved_minus": result["evolved_minus"]}))
     return 0
 

@@ -3,6 +3,7 @@ paired bootstrap, and (slow) the in-process episode runner with common random nu
 
 import ast
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,8 +23,10 @@ from sb3_guider.evolution.search import (
     MixFitness,
     ScenarioSet,
     behaviour_signature,
+    constant_value,
     episodes_for_se,
     paired_bootstrap,
+    plot_search,
     substitute,
     tunable_constants,
 )
@@ -128,6 +131,13 @@ def test_the_ga_puts_tuned_programs_in_place_checkpoints_each_candidate_and_resu
     assert [[(i.source, i.fitness) for i in g.population] for g in run(tmp_path / "b")[0].generations] == signature
     resumed, runner = run(tmp_path / "a")
     assert runner.played == [] and [[(i.source, i.fitness) for i in g.population] for g in resumed.generations] == signature
+    assert Path(plot_search(str(tmp_path / "a"))).stat().st_size > 1000  # the fitness curve
+
+
+def test_constant_programs_are_recognised_by_behaviour():
+    assert constant_value(SEEDS["constant"]) == 0.25
+    assert constant_value(substitute(SEEDS["constant"], {"ALPHA": 0.4})) == 0.4
+    assert constant_value(ADA_PROGRAM) is None and constant_value(SEEDS["art_uncertainty"]) is None
 
 
 def test_paired_bootstrap_and_episode_count():
