@@ -129,9 +129,15 @@ class SafetyVeto:
         observation = obs.detach().cpu().numpy() if isinstance(obs, th.Tensor) else np.asarray(obs)
         probability = np.asarray(self.risk.collision_probability(observation), dtype=np.float64)  # (n, 9)
         self.last_probability = probability
+        self.decisions += int(q_values.shape[0])
+        if q_values.device.type == "cpu" and not q_values.requires_grad:
+            # In numpy: for 12 x 9 values the small torch operations below cost twice as much (~45 vs ~20 us here)
+            values = q_values.numpy()
+            vetoed_values = np.where(self.allowed(probability), values, values.dtype.type(-np.inf))
+            self.overrides += int(np.count_nonzero(vetoed_values.argmax(axis=1) != values.argmax(axis=1)))
+            return th.from_numpy(vetoed_values)
         allowed = th.as_tensor(self.allowed(probability), device=q_values.device)
         vetoed = q_values.masked_fill(~allowed, -th.inf)
-        self.decisions += int(q_values.shape[0])
         self.overrides += int((vetoed.argmax(dim=1) != q_values.argmax(dim=1)).sum())
         return vetoed
 

@@ -120,3 +120,19 @@ def test_simulator_veto_never_keeps_a_doomed_action_when_a_safe_one_exists(tmp_p
         chosen = probability[np.arange(len(actions)), actions]
         has_safe = (probability <= 0.5).any(axis=1)
         assert np.all(chosen[has_safe] <= 0.5)
+
+
+def test_veto_numpy_path_equals_the_torch_path():
+    # CPU values without gradient are vetoed in numpy (for speed); values with a gradient go through torch
+    rng = np.random.default_rng(0)
+    for threshold in (0.3, 0.5):
+        risk = np.round(rng.random((40, 9)), 1)
+        risk[:5] = 0.9  # nothing safe: the least risky stay
+        q = th.as_tensor(np.round(rng.normal(size=(40, 9)), 1), dtype=th.float32)  # ties
+        fast, slow = SafetyVeto(FixedRisk(risk), threshold), SafetyVeto(FixedRisk(risk), threshold)
+        vetoed = fast(th.zeros(40, 39), q)
+        reference = slow(th.zeros(40, 39), q.clone().requires_grad_(True)).detach()
+        assert vetoed.dtype == th.float32 and th.equal(vetoed, reference)
+        assert th.equal(vetoed.argmax(dim=1), reference.argmax(dim=1))
+        assert (fast.decisions, fast.overrides) == (slow.decisions, slow.overrides) and fast.overrides > 0
+        np.testing.assert_array_equal(fast.last_probability, slow.last_probability)
