@@ -483,13 +483,43 @@ class MixFitness:
 
     :param runner: Search scenarios and checkpoints.
     :param tuner: The constants' optimiser (``None``: no tuning).
+    :param cache: A JSON-lines file of the behaviours scored so far (a resumed search then answers a duplicate of a
+        program scored before the kill exactly as the uninterrupted one did).
     """
 
-    def __init__(self, runner: EpisodeRunner, tuner: ConstantTuner | None = None) -> None:
+    def __init__(self, runner: EpisodeRunner, tuner: ConstantTuner | None = None, cache: str | None = None) -> None:
         self.runner = runner
         self.tuner = tuner
-        self.by_behaviour: dict[str, FitnessResult] = {}
+        self.by_behaviour: dict[str, tuple[str, FitnessResult]] = {}  # signature -> (program hash, result)
         self.played = 0  # candidates actually played (not deduplicated)
+        self.cache = cache
+        if cache is not None:
+            from pathlib import Path
+
+            path = Path(cache)
+            for text in path.read_text().splitlines() if path.exists() else []:
+                try:
+                    line = json.loads(text)
+                except json.JSONDecodeError:
+                    continue  # a line cut by a kill
+                result = FitnessResult(line["fitness"], line["metrics"], tuple(line["episodes"]), line.get("source"))
+                for signature in line["signatures"]:
+                    self.by_behaviour[signature] = (line["hash"], result)
+
+    def _remember(self, signatures: list[str], key: str, result: FitnessResult) -> None:
+        for signature in signatures:
+            self.by_behaviour[signature] = (key, result)
+        if self.cache is not None:
+            entry = {
+                "signatures": signatures,
+                "hash": key,
+                "fitness": result.fitness,
+                "metrics": result.metrics,
+                "episodes": list(result.episodes),
+                "source": result.source,
+            }
+            with open(self.cache, "a") as handle:
+                handle.write(json.dumps(entry) + "\n")
 
     def describe(self) -> dict[str, Any]:
         """Settings a resumed run must share."""
@@ -501,9 +531,11 @@ class MixFitness:
         results = []
         for source in sources:
             signature = behaviour_signature(source)
-            known = self.by_behaviour.get(signature)
-            if known is not None:
-                results.append(FitnessResult(known.fitness, {**known.metrics, "duplicate": 1.0}, known.episodes, known.source))
+            key = program_hash(source)
+            if signature in self.by_behaviour:
+                first, known = self.by_behaviour[signature]
+                metrics = known.metrics if first == key else {**known.metrics, "duplicate": 1.0}
+                results.append(FitnessResult(known.fitness, metrics, known.episodes, known.source))
                 continue
             if self.tuner is not None:
                 tuned, episodes, record = self.tuner.tune(source)
@@ -519,9 +551,8 @@ class MixFitness:
                 tuned if tuned != source else None,
             )
             self.played += 1
-            self.by_behaviour[signature] = result
-            if tuned != source:
-                self.by_behaviour[behaviour_signature(tuned)] = result
+            signatures = [signature] if tuned == source else [signature, behaviour_signature(tuned)]
+            self._remember(signatures, key, result)
             results.append(result)
         return results
 
@@ -720,7 +751,8 @@ def run_search(
     say(f"noise: {noise}")
     validator = CachedValidator(workers=1)
     runner = EpisodeRunner(checkpoints, ScenarioSet(world, int(noise["trials_per_condition"])))
-    fitness = MixFitness(runner, ConstantTuner(runner, tuning_trials, sampler, seed, validator, max_constants=5))
+    tuner = ConstantTuner(runner, tuning_trials, sampler, seed, validator, max_constants=5)
+    fitness = MixFitness(runner, tuner, cache=str(folder / "behaviours.jsonl"))
     config = EvolutionConfig(population=population, generations=generations, elites=1, seed=seed)
 
     def report_generation(generation: Any) -> None:

@@ -109,6 +109,16 @@ def test_behaviour_identical_programs_are_scored_once():
     assert third.fitness != first.fitness
 
 
+def test_behaviours_survive_a_restart(tmp_path):
+    renamed = ADA_PROGRAM.replace("d =", "gap =").replace("d >=", "gap >=").replace("d /", "gap /")
+    cache = str(tmp_path / "behaviours.jsonl")
+    before = MixFitness(FakeRunner(), cache=cache)([ADA_PROGRAM])[0]
+    runner = FakeRunner()
+    again, duplicate = MixFitness(runner, cache=cache)([ADA_PROGRAM, renamed])
+    assert runner.played == [] and again == before  # the same answer as before the restart, not a duplicate's
+    assert duplicate.metrics["duplicate"] == 1.0 and duplicate.fitness == before.fitness
+
+
 def test_the_ga_puts_tuned_programs_in_place_checkpoints_each_candidate_and_resumes(tmp_path, validator):
     config = EvolutionConfig(population=4, generations=3, seed=2)
 
