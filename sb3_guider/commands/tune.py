@@ -22,8 +22,10 @@ processes share it. ``--n-trials`` caps the trials of one process. Storage: ``sq
 machine or on a shared file system), or an RDB URL such as ``postgresql://user:pass@host/db`` (many machines).
 Trial models are saved under ``DIR/trials/NNNN/``: the process that re-checks needs all of them (a shared ``DIR``,
 or copy them and rerun with ``--n-trials 0``). A failed trial is replaced by a new ticket when the command is run
-again; a killed process leaves its trial RUNNING, which ``--fail-running`` (with no other process at work) fails
-and replaces.
+again. A killed process leaves its trial RUNNING: every run of the command first fails the RUNNING trials whose
+process (recorded when it claimed them, ``worker``: host and pid) is gone from this machine and enqueues their
+parameters again, so a plain rerun finishes the study; the trials of a process on another machine cannot be checked
+from here, and ``--fail-running`` (with no other process at work) fails and replaces them.
 
 Seeding: TPE is seeded per trial from ``--seed`` and the trial number, so the same seed gives the same sampled
 parameters for a trial whichever process runs it (processes with one seed never propose the same random
@@ -830,7 +832,7 @@ def objective(trial: optuna.Trial, ctx: TuneContext) -> float:
     params = {spec.name: spec.suggest(trial) for spec in preset.search_space}
     model_path = ctx.model_path(trial.number)
     trial.set_user_attr("model", str(model_path.relative_to(ctx.out)))
-    trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+    trial.set_user_attr(WORKER_ATTR, this_worker())  # (claim_trial set it already; a trial claimed by hand too)
     print(f"[tune] trial {trial.number}: {json.dumps(params)}", flush=True)
     train_trial(ctx, params, model_path.parent)
 
@@ -871,6 +873,9 @@ def claim_trial(study: optuna.Study) -> optuna.Trial | None:
         for frozen in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
             try:
                 if storage.set_trial_state_values(frozen._trial_id, state=TrialState.RUNNING):
+                    # whose it is, at once: a later run can then tell a trial of a killed process from a live one
+                    storage.set_trial_user_attr(frozen._trial_id, WORKER_ATTR, this_worker())
+                    storage.set_trial_user_attr(frozen._trial_id, WORKER_START_ATTR, _process_start(os.getpid()))
                     return optuna.Trial(study, frozen._trial_id)
             except UpdateFinishedTrialError:
                 continue  # another process ran it meanwhile
@@ -921,6 +926,72 @@ def issue_tickets(study: optuna.Study, total: int, defaults: dict[str, Any]) -> 
         study.enqueue_trial({})  # TPE samples every parameter when the trial starts
         issued += 1
     return issued
+
+
+#: User attributes of a claimed trial: ``host:pid`` of the process that runs it, and that process's start time.
+WORKER_ATTR, WORKER_START_ATTR = "worker", "worker_start"
+
+
+def this_worker() -> str:
+    """``host:pid`` of this process."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _process_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (``/proc``; ``None`` elsewhere or when it is gone): tells a reused pid."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]  # field 22, after the name
+    except (OSError, IndexError):
+        return None
+
+
+def worker_alive(worker: str | None, start: str | None = None) -> bool | None:
+    """
+    Whether the process ``worker`` (``host:pid``) still runs: ``None`` when this process cannot tell (another host,
+    no record).
+    """
+    if not worker or ":" not in worker:
+        return None
+    host, _, pid_text = worker.rpartition(":")
+    if host != socket.gethostname() or not pid_text.isdigit():
+        return None
+    pid = int(pid_text)
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # it exists, under another user
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True  # no /proc: the pid exists
+    if state in ("Z", "X"):  # killed, not yet reaped
+        return False
+    return start is None or _process_start(pid) == start  # another process with a reused pid is not the owner
+
+
+def fail_dead_running(study: optuna.Study) -> list[int]:
+    """
+    Fail the RUNNING trials whose process is gone from this machine (killed, crashed) and enqueue their parameters
+    again (with their ``defaults`` mark), so that the study still ends with its total. Trials of live processes, and
+    of processes this one cannot check (another machine), stay RUNNING. Call it under the set-up lock.
+
+    :return: The numbers of the trials failed.
+    """
+    numbers = []
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if worker_alive(trial.user_attrs.get(WORKER_ATTR), trial.user_attrs.get(WORKER_START_ATTR)) is not False:
+            continue
+        if study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
+            attrs = {"retry_of": trial.number}
+            if trial.user_attrs.get("defaults"):
+                attrs["defaults"] = True
+            # what it sampled, or (killed before sampling) what it was enqueued with, such as the defaults
+            params = {**trial.system_attrs.get("fixed_params", {}), **trial.params}
+            study.enqueue_trial(params, user_attrs=attrs, skip_if_exists=False)
+            numbers.append(trial.number)
+    return numbers
 
 
 def fail_running(study: optuna.Study) -> list[int]:
@@ -981,6 +1052,12 @@ def setup_study(
             )
         if study.direction.name.lower() != preset.direction:
             raise ValueError(f"study {name!r} is to {study.direction.name.lower()}, the objective to {preset.direction}")
+        if failed := fail_dead_running(study):
+            print(
+                f"[tune] trial(s) {failed} were RUNNING in a process that is gone (killed?): marked FAIL, their "
+                "parameters enqueued again",
+                flush=True,
+            )
         if fail_stale and (failed := fail_running(study)):
             print(f"[tune] marked the RUNNING trial(s) {failed} FAIL; they are issued again", flush=True)
         defaults = default_params(preset, _pgm_config(ctx.pgm))
@@ -1238,11 +1315,19 @@ def run_tune(args: argparse.Namespace) -> dict[str, Any]:
     if args.no_recheck:
         pass
     elif open_trials:
-        print(
-            f"[tune] {len(open_trials)} trial(s) still waiting or running: the process that finishes the study writes "
-            f"{out / 'best.json'} (or rerun with --n-trials 0 once they are done)",
-            flush=True,
-        )
+        running = [t for t in open_trials if t.state == TrialState.RUNNING]
+        waiting = len(open_trials) - len(running)
+        text = f"[tune] {waiting} trial(s) waiting, {len(running)} running"
+        if running:
+            owners = ", ".join(f"{t.number} ({t.user_attrs.get(WORKER_ATTR, 'no worker recorded')})" for t in running)
+            text += (
+                f" (trial (worker): {owners}): the process that finishes the study writes {out / 'best.json'}. If a "
+                "running trial's process is gone on another machine (this one fails those of gone local processes "
+                "by itself), rerun with --fail-running while no other process works on the study"
+            )
+        else:
+            text += f": rerun the command (or with --n-trials N) to run them; the last process writes {out / 'best.json'}"
+        print(text, flush=True)
     else:
         result = recheck(study, ctx, args.eval_workers, config_hash(fingerprint))
         summary["best"] = result["best"]

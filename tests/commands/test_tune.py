@@ -341,3 +341,43 @@ def test_bad_presets_and_storages_exit_2_before_training(tmp_path, capsys, pgm, 
 def test_missing_pgm_exits_2(tmp_path, capsys):
     code, err = tune(capsys, write_preset(tmp_path), tmp_path / "none.pt", tmp_path / "study")
     assert code == 2 and "--pgm: no PGM file" in err
+
+
+def _dead_pid():
+    process = subprocess.Popen([sys.executable, "-c", "pass"])
+    process.wait()  # gone, and reaped
+    return process.pid
+
+
+def test_a_plain_rerun_after_a_kill_fails_the_dead_trial_reruns_its_parameters_and_finishes(tmp_path, capsys, pgm):
+    from sb3_guider.commands.tune import WORKER_ATTR, worker_alive
+
+    preset, out = write_preset(tmp_path, n_trials=2), tmp_path / "study"
+    code, summary = tune(capsys, preset, pgm, out, "--n-trials", "0")  # the study and its tickets, nothing run
+    assert code == 0 and summary["ran"] == [] and summary["best"] is None
+    study = load(out)
+    killed = claim_trial(study)  # the defaults trial, claimed (it is RUNNING) by a process then killed
+    assert study.trials[0].user_attrs[WORKER_ATTR].endswith(f":{os.getpid()}")
+    worker = study.trials[0].user_attrs[WORKER_ATTR].rsplit(":", 1)[0] + f":{_dead_pid()}"
+    study._storage.set_trial_user_attr(killed._trial_id, WORKER_ATTR, worker)
+    assert worker_alive(worker) is False and worker_alive(f"{worker.rsplit(':', 1)[0]}:{os.getpid()}") is True
+    assert worker_alive("another-machine:1") is None
+
+    code, summary = tune(capsys, preset, pgm, out)  # plainly, no --fail-running
+    assert code == 0, summary
+    trials = load(out).get_trials()
+    assert [t.state for t in trials] == [TrialState.FAIL] + [t.state for t in trials[1:]]
+    assert all(t.state in FINISHED for t in trials[1:]) and len(trials) == 3  # the total of 2 alive trials kept
+    retry = next(t for t in trials if t.user_attrs.get("retry_of") == 0)
+    assert retry.params == DEFAULTS and retry.user_attrs["defaults"] is True  # its parameters, run again
+    assert summary["best"] is not None and (out / "best.json").is_file()
+
+
+def test_a_trial_of_a_live_process_stays_running_and_the_hint_names_fail_running(tmp_path, capsys, pgm):
+    preset, out = write_preset(tmp_path, n_trials=1), tmp_path / "study"
+    assert tune(capsys, preset, pgm, out, "--n-trials", "0")[0] == 0
+    claim_trial(load(out))  # RUNNING, owned by this (live) process
+    code = main(["tune", "--config", str(preset), "--pgm", str(pgm), "--out", str(out)])
+    text = capsys.readouterr().out
+    assert code == 0 and load(out).trials[0].state == TrialState.RUNNING and not (out / "best.json").exists()
+    assert "--fail-running" in text and "--n-trials 0" not in text and f":{os.getpid()})" in text
