@@ -77,7 +77,11 @@ step "guider reproduce --preset quick --dry-run"
 "$GUIDER" reproduce --preset quick --dry-run --out quick >"$WORK/reproduce.log" 2>&1 ||
     { cat "$WORK/reproduce.log" >&2; fail "guider reproduce --preset quick --dry-run"; }
 grep -q "maritime/train" "$WORK/reproduce.log" || { cat "$WORK/reproduce.log" >&2; fail "the dry run lists no training unit"; }
-step "the shipped protocol and zoo config by name"
+step "guider evaluate --protocol quick (a shipped protocol by name)"
+"$GUIDER" evaluate --methods iapf --protocol quick --trials 1 --no-trajectories --no-progress --out eval >"$WORK/eval.log" 2>&1 ||
+    { cat "$WORK/eval.log" >&2; fail "guider evaluate --protocol quick"; }
+[ -s eval/table.md ] || fail "guider evaluate wrote no table.md"
+step "the shipped protocols and zoo configs by name"
 "$VPY" -c 'from sb3_guider.evaluation import load_protocol; assert load_protocol("maritime").name' ||
     fail "load_protocol('maritime')"
 "$VPY" - <<'PY' || fail "python -m sb3_guider.zoo: --conf-file iqn"
