@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import pickle
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +57,17 @@ def _key_map() -> dict[str, str]:
     return {f"{src}.{kind}": f"{dst}.{kind}" for src, dst in REFERENCE_KEY_MAP.items() for kind in ("weight", "bias")}
 
 
+def _unpickler_reason(error: Exception) -> str:
+    """The line of torch's weights-only unpickler message that names what it refused."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    for index, line in enumerate(lines):
+        if "WeightsUnpickler error" in line:
+            rest = line.split("WeightsUnpickler error:", 1)[-1].strip()
+            reason = rest or (lines[index + 1] if index + 1 < len(lines) else "refused")
+            return reason.split(". ")[0].rstrip(".")  # its first sentence, without the advice that follows
+    return lines[0].split(". ")[0] if lines else type(error).__name__
+
+
 def read_reference_state_dict(path: str | os.PathLike[str]) -> dict[str, th.Tensor]:
     """
     Read a reference ``network_params.pth`` (``torch.load(weights_only=True)``, mapped to the CPU: the shipped file was
@@ -68,12 +81,23 @@ def read_reference_state_dict(path: str | os.PathLike[str]) -> dict[str, th.Tens
     if not path.is_file():
         raise ValueError(f"{path}: no such file (the reference's network_params.pth)")
     try:
-        state = th.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # truncated, not a torch file, or objects weights_only refuses
-        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # torch's note on a pickle protocol it did not write
+            state = th.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        if "Unsupported global" not in str(error):  # not even a pickle torch wrote (a text file, another format)
+            raise ValueError(
+                f"{path}: not a readable torch file (truncated, damaged or another format: {_unpickler_reason(error)})"
+            ) from error
+        # objects other than tensors and containers (a pickled module...)
         raise ValueError(
-            f"{path}: not a torch state dict readable with weights_only=True "
-            f"(the reference's network_params.pth): {first_line}"
+            f"{path}: holds objects that torch.load(weights_only=True) does not unpickle ({_unpickler_reason(error)}); "
+            "the reference's network_params.pth is a state dict of tensors"
+        ) from error
+    except Exception as error:  # truncated, damaged, not a torch file
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else "unexpected end of file"
+        raise ValueError(
+            f"{path}: not a readable torch file (truncated, damaged or another format: {type(error).__name__}: {reason})"
         ) from error
     if not isinstance(state, dict) or not all(isinstance(value, th.Tensor) for value in state.values()):
         raise ValueError(f"{path}: holds a {type(state).__name__}, not a state dict of tensors (reference IQN_Policy)")

@@ -165,11 +165,11 @@ def test_wrong_files_give_a_clear_error(random_reference, tmp_path, env):
     network, path = random_reference
     truncated = tmp_path / "truncated.pth"
     truncated.write_bytes(path.read_bytes()[:5000])
-    with pytest.raises(ValueError, match=r"truncated\.pth: not a torch state dict readable with weights_only=True"):
+    with pytest.raises(ValueError, match=r"truncated\.pth: not a readable torch file \(truncated, damaged"):
         load_reference_iqn(truncated, env)
     text = tmp_path / "notes.pth"
     text.write_text("not a network")
-    with pytest.raises(ValueError, match=r"notes\.pth: not a torch state dict"):
+    with pytest.raises(ValueError, match=r"notes\.pth: not a readable torch file"):
         load_reference_iqn(text, env)
     with pytest.raises(ValueError, match=r"absent\.pth: no such file"):
         load_reference_iqn(tmp_path / "absent.pth", env)
@@ -189,7 +189,7 @@ def test_wrong_files_give_a_clear_error(random_reference, tmp_path, env):
         load_reference_iqn(small, env)
     pickled = tmp_path / "module.pth"
     th.save(network, pickled)  # a whole module: weights_only refuses to unpickle it
-    with pytest.raises(ValueError, match=r"module\.pth: not a torch state dict readable with weights_only=True"):
+    with pytest.raises(ValueError, match=r"module\.pth: holds objects .*weights_only=True.*ReferenceIQNPolicy"):
         load_reference_iqn(pickled, env)
     with pytest.raises(ValueError, match="architecture is fixed"):
         load_reference_iqn(path, env, policy_kwargs={"net_arch": [64]})
