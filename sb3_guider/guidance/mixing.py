@@ -10,8 +10,10 @@ Pure functions and small classes, so that the caller (IQN's action selection, a 
   the literal form pushes the agent *away* from the recommended action when Q < 0 (our rewards make that common:
   −100 per collision). The default ``"sign_safe"`` form applies Eq. 4 to ``Q - min_a Q`` (all ≥ 0) and adds
   ``min_a Q`` back: the ordering of a positive prior is kept whatever the sign of Q, and the result is
-  shift-equivariant. Rows with no accepted guidance (``p~ = 0``, gate rejected) are returned unchanged ("revert
-  to standard RL").
+  shift-equivariant. Both multiplicative forms give a recommended action with the lowest Q no weight at all
+  (``(Q - min Q) = 0``), so ``"additive"`` adds ``2 λ p~(a) (max_a Q - min_a Q)``: a certain recommendation always
+  wins from λ > 0.5 on, and at λ = 0.1 where it is within a fifth of the value range of the agent's choice. Rows with no
+  accepted guidance (``p~ = 0``, gate rejected) are returned unchanged ("revert to standard RL").
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ from typing import Literal
 import numpy as np
 import torch as th
 
-MixMode = Literal["sign_safe", "literal"]
+MixMode = Literal["sign_safe", "literal", "additive"]
+MIX_MODES: tuple[str, ...] = ("sign_safe", "literal", "additive")
 
 
 class UncertaintyTrigger:
@@ -115,17 +118,20 @@ def mix_q(
     :param q_values: ``(B, A)`` action values.
     :param prior: ``(B, A)`` gated PGM prior ``p~`` (rows of zeros: no guidance).
     :param lam: λ, a scalar or ``(B,)`` (e.g. 0 for slots where the trigger did not fire).
-    :param mode: ``"sign_safe"`` (default) or ``"literal"``.
+    :param mode: ``"sign_safe"`` (default), ``"literal"`` or ``"additive"``.
     :return: ``(B, A)`` mixed values; unguided rows are exactly ``q_values``.
     """
-    if mode not in ("sign_safe", "literal"):
-        raise ValueError(f"mode must be 'sign_safe' or 'literal', got {mode!r}")
+    if mode not in MIX_MODES:
+        raise ValueError(f"mode must be one of {', '.join(MIX_MODES)}, got {mode!r}")
     q = th.as_tensor(q_values, dtype=th.float32)
     p = th.as_tensor(prior, dtype=q.dtype, device=q.device)
     lam_t = th.as_tensor(lam, dtype=q.dtype, device=q.device).reshape(-1, 1)  # (B or 1, 1)
     factor = (1.0 - lam_t) + lam_t * p  # (B, A)
     if mode == "literal":
         mixed = q * factor
+    elif mode == "additive":
+        spread = q.max(dim=-1, keepdim=True).values - q.min(dim=-1, keepdim=True).values  # (B, 1)
+        mixed = q + 2.0 * lam_t * p * spread
     else:
         floor = q.min(dim=-1, keepdim=True).values  # (B, 1)
         mixed = (q - floor) * factor + floor

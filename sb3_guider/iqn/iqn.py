@@ -6,7 +6,7 @@ import io
 import pathlib
 import warnings
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -264,6 +264,9 @@ class IQN(OffPolicyAlgorithm):
         self.max_grad_norm = max_grad_norm
         # "epsilon" for the epsilon-greedy exploration
         self.exploration_rate = 0.0
+        # (observation, actions, explored rows) -> actions: a callback's say over the epsilon-random actions
+        # (PGMGuidance draws them from the PGM's prior, or vetoes the ones predicted to collide); not saved
+        self.exploration_hook: Callable[[Any, np.ndarray, np.ndarray], np.ndarray] | None = None
         self.n_tau_train = n_tau_train
         self.n_tau_target = n_tau_target
         self.n_tau_act = n_tau_act
@@ -549,6 +552,8 @@ class IQN(OffPolicyAlgorithm):
         if explore.any():
             action = action.copy()
             action[explore] = np.random.randint(n_actions, size=int(explore.sum()))  # noqa: NPY002
+            if self.exploration_hook is not None:
+                action = self.exploration_hook(observation, action, explore)
         return action, state
 
     def _sample_action(
@@ -712,6 +717,7 @@ class IQN(OffPolicyAlgorithm):
             "_clip_owner",
             "_learner",
             "_explicit_cache",
+            "exploration_hook",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
