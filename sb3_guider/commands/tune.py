@@ -876,6 +876,7 @@ def claim_trial(study: optuna.Study) -> optuna.Trial | None:
                     # whose it is, at once: a later run can then tell a trial of a killed process from a live one
                     storage.set_trial_user_attr(frozen._trial_id, WORKER_ATTR, this_worker())
                     storage.set_trial_user_attr(frozen._trial_id, WORKER_START_ATTR, _process_start(os.getpid()))
+                    storage.set_trial_user_attr(frozen._trial_id, WORKER_PIDNS_ATTR, _pid_namespace())
                     return optuna.Trial(study, frozen._trial_id)
             except UpdateFinishedTrialError:
                 continue  # another process ran it meanwhile
@@ -928,8 +929,16 @@ def issue_tickets(study: optuna.Study, total: int, defaults: dict[str, Any]) -> 
     return issued
 
 
-#: User attributes of a claimed trial: ``host:pid`` of the process that runs it, and that process's start time.
-WORKER_ATTR, WORKER_START_ATTR = "worker", "worker_start"
+#: User attributes of a claimed trial: ``host:pid`` of the process that runs it, that process's start time and its pid
+#: namespace (containers sharing a host name and a storage have pids of their own).
+WORKER_ATTR, WORKER_START_ATTR, WORKER_PIDNS_ATTR = "worker", "worker_start", "worker_pidns"
+
+
+def _pid_namespace() -> str | None:
+    try:
+        return os.readlink("/proc/self/ns/pid")
+    except OSError:
+        return None
 
 
 def this_worker() -> str:
@@ -981,6 +990,9 @@ def fail_dead_running(study: optuna.Study) -> list[int]:
     """
     numbers = []
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        namespace = trial.user_attrs.get(WORKER_PIDNS_ATTR)
+        if namespace is not None and namespace != _pid_namespace():
+            continue  # its pid means nothing here
         if worker_alive(trial.user_attrs.get(WORKER_ATTR), trial.user_attrs.get(WORKER_START_ATTR)) is not False:
             continue
         if study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):

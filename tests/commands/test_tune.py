@@ -381,3 +381,22 @@ def test_a_trial_of_a_live_process_stays_running_and_the_hint_names_fail_running
     text = capsys.readouterr().out
     assert code == 0 and load(out).trials[0].state == TrialState.RUNNING and not (out / "best.json").exists()
     assert "--fail-running" in text and "--n-trials 0" not in text and f":{os.getpid()})" in text
+
+
+def test_only_trials_of_gone_processes_of_this_machine_and_pid_namespace_are_failed_and_enqueued_again():
+    from sb3_guider.commands.tune import WORKER_ATTR, WORKER_PIDNS_ATTR, fail_dead_running, this_worker
+
+    study = optuna.create_study()
+    issue_tickets(study, 4, {"x": 0.25})
+    trials = [claim_trial(study) for _ in range(4)]
+    host = this_worker().rsplit(":", 1)[0]
+    dead = f"{host}:{_dead_pid()}"
+    owners = {0: dead, 1: this_worker(), 2: "another-machine:12345", 3: dead}
+    for trial in trials:
+        study._storage.set_trial_user_attr(trial._trial_id, WORKER_ATTR, owners[trial.number])
+    study._storage.set_trial_user_attr(trials[3]._trial_id, WORKER_PIDNS_ATTR, "pid:[1]")  # another container
+    assert fail_dead_running(study) == [0]
+    states = [t.state for t in study.trials]
+    assert states == [TrialState.FAIL, TrialState.RUNNING, TrialState.RUNNING, TrialState.RUNNING, TrialState.WAITING]
+    assert study.trials[4].system_attrs["fixed_params"] == {"x": 0.25} and study.trials[4].user_attrs["retry_of"] == 0
+    assert issue_tickets(study, 4, {"x": 0.25}) == 0  # the retry keeps the total
