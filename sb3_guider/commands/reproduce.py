@@ -54,7 +54,7 @@ from typing import Any
 from sb3_guider.commands import StageLog, config_hash, file_digest
 from sb3_guider.common.resources import shipped, shipped_names
 
-STAGES = ("distill", "train", "evolve", "evaluate", "report")
+STAGES = ("distill", "train", "safety", "evolve", "evaluate", "report")
 ALGORITHMS = ("iqn", "pgm_iqn", "ieqn")
 ENVS = ("maritime", "terrestrial")
 #: The shipped presets (``quick``, ``laptop``, ``paper``), inside the package so that any install finds them.
@@ -64,6 +64,11 @@ PRESET_SECTIONS: dict[str, set[str]] = {
     "train": {"algos", "config", "timesteps", "stage_steps", "n_slots", "percentile", "checkpoint_every", "curve_every"},
     "evolve": {"population", "generations", "trials", "max_steps", "workers", "seed", "checkpoint_seed", "compare_trials"},
     "evaluate": {"protocol", "trials", "workers", "chunk_size"},
+}
+#: Optional sections: ``safety`` distils the privileged simulator teacher into a PGM with a safety head on the
+#: Phase-1 policy's own states (``guider distill --teacher simulator``); GUIDER then deploys its collision veto.
+OPTIONAL_SECTIONS: dict[str, set[str]] = {
+    "safety": {"snapshots", "rounds", "epochs", "alpha", "seed", "checkpoint_seed", "veto_threshold"},
 }
 #: Table 3 rows and the ablations: label -> (evaluation registry name, the training run it needs or None).
 EVALUATED_METHODS: dict[str, tuple[str, str | None]] = {
@@ -77,6 +82,12 @@ EVALUATED_METHODS: dict[str, tuple[str, str | None]] = {
     "GUIDER (w/o RA)": ("guider-wo-ra", "pgm_iqn"),
     "GUIDER-Ada": ("guider-ada", "pgm_iqn"),
     "GUIDER-ART": ("guider-art", "pgm_iqn"),
+}
+#: With a ``safety`` section, GUIDER acts under the veto and these rows show what each part adds (Table 3 / Fig. 8).
+VETO_ABLATIONS: dict[str, tuple[str, str, bool]] = {  # label -> (registry name, training run, with the veto)
+    "GUIDER (w/o veto)": ("guider", "pgm_iqn", False),
+    "IQN + veto": ("iqn", "iqn", True),
+    "Ada-IQN + veto": ("ada-iqn", "iqn", True),
 }
 
 
@@ -148,10 +159,12 @@ def load_reproduce_preset(preset: str) -> tuple[dict[str, Any], Path]:
 
 def _check_preset(data: dict[str, Any], path: Path) -> None:
     """Check the sections and keys of a preset; resolve its per-environment files against ``path``'s folder."""
-    unknown = sorted(set(data) - {"name", "seeds", "envs", *PRESET_SECTIONS})
+    unknown = sorted(set(data) - {"name", "seeds", "envs", *PRESET_SECTIONS, *OPTIONAL_SECTIONS})
     if unknown:
         raise ValueError(f"--preset {path}: unknown key(s) {unknown}")
-    for section, keys in PRESET_SECTIONS.items():
+    for section, keys in {**PRESET_SECTIONS, **OPTIONAL_SECTIONS}.items():
+        if section in OPTIONAL_SECTIONS and section not in data:
+            continue
         if not isinstance(data.get(section), dict):
             raise ValueError(f"--preset {path}: missing section {section!r} (a mapping)")
         extra = sorted(set(data[section]) - keys)
@@ -164,6 +177,8 @@ def _check_preset(data: dict[str, Any], path: Path) -> None:
     if not isinstance(algos, list) or not set(algos) <= set(ALGORITHMS) or not algos:
         raise ValueError(f"--preset {path}: train.algos must be a list drawn from {list(ALGORITHMS)}, got {algos!r}")
     data["train"]["algos"] = algos
+    if "safety" in data and "pgm_iqn" not in algos:
+        raise ValueError(f"--preset {path}: the safety stage distils on PGM-IQN's states: train.algos needs pgm_iqn")
     for section, key in (("train", "config"), ("evaluate", "protocol")):
         per_env = data[section].get(key)
         if not isinstance(per_env, dict) or not set(per_env) <= set(ENVS) or not per_env:
@@ -286,6 +301,24 @@ def plan(
                 key = f"{env}/train/{algo}_s{seed}"
                 units.append(Unit(key, "train", argv, inputs, outputs, folder, run_flags=run_flags, out=out))
 
+        safety = preset.get("safety")
+        veto: dict[str, Any] = {}
+        if safety is not None:
+            behaviour = _run_folder(out, env, "pgm_iqn", safety.get("checkpoint_seed", preset["seeds"][0])) / "final_model.zip"
+            folder = root / "safety"
+            argv = ["distill", "--teacher", "simulator", "--env", env, "--behaviour", str(behaviour), "--out", str(folder)]
+            flags = {
+                "snapshots": "--snapshots",
+                "rounds": "--rounds",
+                "epochs": "--epochs",
+                "alpha": "--alpha",
+                "seed": "--seed",
+            }
+            argv += ["--no-progress", *_flags(safety, flags)]
+            outputs = [folder / "pgm.pt", folder / "validation.json"]
+            units.append(Unit(f"{env}/safety", "safety", argv, [behaviour], outputs, folder, out=out))
+            veto = {"veto": str(folder / "pgm.pt"), "veto_threshold": float(safety.get("veto_threshold", 0.5))}
+
         checkpoint_seed = evolve.get("checkpoint_seed", preset["seeds"][0])
         phase1 = _run_folder(out, env, "pgm_iqn" if "pgm_iqn" in train["algos"] else "iqn", checkpoint_seed)
         phase1_model = phase1 / "final_model.zip"
@@ -311,7 +344,11 @@ def plan(
         argv += ["--workers", str(workers or evaluate.get("workers", 1))]
         argv += _flags(evaluate, {"trials": "--trials", "chunk_size": "--chunk-size"})
         inputs = [Path(evaluate["protocol"][env])]
-        for label, (name, run) in EVALUATED_METHODS.items():
+        rows = {label: (name, run, label == "GUIDER") for label, (name, run) in EVALUATED_METHODS.items()}
+        if veto:
+            rows.update(VETO_ABLATIONS)
+            inputs.append(Path(veto["veto"]))
+        for label, (name, run, vetoed) in rows.items():
             if run is None:
                 argv += ["--method-json", json.dumps({"name": name, "label": label})]
                 continue
@@ -322,6 +359,8 @@ def plan(
                 kwargs: dict[str, Any] = {"checkpoint": str(model)}
                 if name == "guider":
                     kwargs["program"] = str(root / "evolve" / "best_risk_alpha.py")
+                if vetoed:
+                    kwargs.update(veto)
                 argv += ["--method-json", json.dumps({"name": name, "kwargs": kwargs, "label": label, "seed": seed})]
                 inputs += [model] + ([Path(kwargs["program"])] if "program" in kwargs else [])
         inputs = list(dict.fromkeys(inputs))
@@ -711,6 +750,20 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
         else:
             lines += ["(distill stage not run)", ""]
 
+        safety = root / "safety" / "validation.json"
+        if safety.is_file():  # the privileged distillation of a preset with a safety section
+            report = json.loads(safety.read_text())
+            section["safety_validation"] = report
+            head = report["safety"]
+            lines += [
+                "### Safety head (simulator teacher, held-out states of the last DAgger round)",
+                "",
+                f"{head['n_states']} states, {100 * head['positive_rate']:.2f} % of the (state, action) pairs lead to "
+                f"an unavoidable collision; AUC {head['auc']:.3f}, Brier {head['brier']:.4f}, precision "
+                f"{head['precision']:.3f} / recall {head['recall']:.3f} at the veto threshold {head['threshold']}; "
+                f"fine head coverage {100 * report['fine_coverage']:.1f} % / accuracy {100 * report['fine_accuracy']:.1f} %.",
+                "",
+            ]
         groups, unfinished = _training_curves(root / "train")
         section["unfinished_training_runs"] = unfinished
         lines += ["### Training curves (Fig. 4 style)", ""]

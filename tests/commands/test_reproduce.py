@@ -49,7 +49,7 @@ def _preset(tmp_path, **changes):
         "evaluate": {"protocol": {"maritime": "tiny_eval.yml"}, "trials": 1, "workers": 1},
     }
     for section, values in changes.items():
-        preset[section] = {**preset[section], **values} if isinstance(values, dict) else values
+        preset[section] = {**preset.get(section, {}), **values} if isinstance(values, dict) else values
     path = tmp_path / "tiny.yml"
     path.write_text(yaml.safe_dump(preset))
     return path
@@ -213,10 +213,10 @@ def test_bad_presets_are_rejected_with_the_problem_named(tmp_path, changes, mess
 
 
 def test_shipped_presets_load_and_unknown_names_are_listed():
-    for name in ("quick", "laptop", "paper"):
+    for name in ("quick", "laptop", "paper", "guider"):
         preset, path = load_reproduce_preset(name)
         assert path.name == f"{name}.yml" and set(preset["train"]["config"]) == {"maritime", "terrestrial"}
-    with pytest.raises(ValueError, match="shipped: laptop, paper, quick"):
+    with pytest.raises(ValueError, match="shipped: guider, laptop, paper, quick"):
         load_reproduce_preset("nope")
 
 
@@ -307,3 +307,35 @@ def test_readme_table3_puts_the_paper_beside_the_run_and_gives_tsr_per_seed(tmp_
     (folder / "table.md").write_text("no table here\n")
     with pytest.raises(ValueError, match="no table"):
         script.all_conditions_rows(folder / "table.md")
+
+
+def test_a_safety_section_adds_the_privileged_distillation_and_the_veto_rows(tmp_path):
+    preset, _ = load_reproduce_preset(str(_preset(tmp_path, safety={"snapshots": 300, "rounds": 2, "veto_threshold": 0.4})))
+    units = {unit.key: unit for unit in plan(preset, tmp_path / "run", ["maritime"], [0], None)}
+    safety = units["maritime/safety"]
+    assert safety.argv[:3] == ["distill", "--teacher", "simulator"]
+    assert str(tmp_path / "run" / "maritime" / "train" / "pgm_iqn_s0" / "final_model.zip") in safety.argv
+    assert ["--rounds", "2"] == safety.argv[safety.argv.index("--rounds") : safety.argv.index("--rounds") + 2]
+    argv = units["maritime/evaluate"].argv
+    specs = [json.loads(argv[i + 1]) for i, a in enumerate(argv) if a == "--method-json"]
+    by_label = {spec["label"]: spec for spec in specs}
+    pgm = str(tmp_path / "run" / "maritime" / "safety" / "pgm.pt")
+    assert by_label["GUIDER"]["kwargs"]["veto"] == pgm and by_label["GUIDER"]["kwargs"]["veto_threshold"] == 0.4
+    assert "veto" not in by_label["GUIDER (w/o veto)"]["kwargs"] and "veto" not in by_label["GUIDER-Ada"]["kwargs"]
+    assert "IQN + veto" not in by_label  # the tiny preset trains no plain IQN
+    assert Path(pgm) in units["maritime/evaluate"].inputs
+    plain, _ = load_reproduce_preset(str(_preset(tmp_path)))
+    assert "maritime/safety" not in {unit.key for unit in plan(plain, tmp_path / "run", ["maritime"], [0], None)}
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"safety": {"horizon": 3}}, "unknown key(s) ['horizon'] in 'safety'"),
+        ({"safety": {"rounds": 1}, "train": {"algos": ["iqn"]}}, "train.algos needs pgm_iqn"),
+        ({"safety": 3}, "'safety' (a mapping)"),
+    ],
+)
+def test_bad_safety_sections_are_rejected(tmp_path, changes, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        load_reproduce_preset(str(_preset(tmp_path, **changes)))

@@ -1,0 +1,45 @@
+# guider reproduce --preset guider: the paper preset plus what makes GUIDER's knowledge reach the deployed robots.
+# After Phase-1 training, the privileged simulator teacher (rollouts of every action in a copy of the true world)
+# labels the states of the first seed's PGM-IQN policy in DAgger rounds (guider distill --teacher simulator); the
+# PGM's safety head learns which actions lead to an unavoidable collision, and GUIDER deploys its collision veto
+# (an action whose predicted probability exceeds veto_threshold is taken out of the argmax). Table 3 then also has
+# GUIDER (w/o veto), IQN + veto and Ada-IQN + veto. Everything else is the paper preset's, so the two tables stand
+# side by side. Run it in pieces like the paper preset, e.g.
+#   guider reproduce --preset guider --env maritime --stages distill train --seeds 0 1
+#   guider reproduce --preset guider --env maritime --stages safety evolve evaluate report
+name: guider
+seeds: [0, 1, 2, 3, 4]
+distill:
+  snapshots: 20000
+  epochs: 40
+  behaviour: iapf
+  seed: 0
+train:
+  algos: [iqn, pgm_iqn, ieqn]
+  config: {maritime: ../train/iqn_maritime.yml, terrestrial: ../train/iqn_terrestrial.yml}
+  timesteps: 7625000       # slot steps = 3 x 0.5 M joint world steps on 21 slots
+  stage_steps: 500000
+  n_slots: 21
+  percentile: 90
+  checkpoint_every: 500000
+safety:
+  snapshots: 60000         # labelled robot states per round, over the protocol's mix of 3-12 robots
+  rounds: 2
+  epochs: 20
+  alpha: 0.25              # CVaR level the behaviour acts on while its states are collected
+  seed: 0
+  checkpoint_seed: 0       # whose PGM-IQN states are labelled
+  veto_threshold: 0.5
+evolve:
+  population: 10
+  generations: 10
+  trials: 20
+  max_steps: 360
+  workers: 2
+  seed: 0
+  checkpoint_seed: 0
+  compare_trials: 50
+evaluate:
+  protocol: {maritime: ../eval/maritime.yml, terrestrial: ../eval/terrestrial.yml}
+  trials: 100
+  workers: 2
