@@ -869,6 +869,9 @@ def prove(
     checkpoints: Sequence[str],
     trials: int,
     out: str | None = None,
+    offset: int = 0,
+    with_art: bool = True,
+    filename: str = "proof.json",
 ) -> dict[str, Any]:
     """
     The final comparison on the world's test scenarios (``EVALUATION_SEEDS``, the test protocol's seed blocks):
@@ -880,20 +883,25 @@ def prove(
     :param constant_alpha: The best constant α of the search.
     :param checkpoints: Phase-1 checkpoints (the five training seeds).
     :param trials: Test seeds per (checkpoint, robot count).
-    :param out: Folder for ``proof.json`` (optional).
+    :param out: Folder for the result (optional).
+    :param offset: First test seed per condition (a replication on further seeds).
+    :param with_art: Include ART-IQN's forecaster.
+    :param filename: File name of the result in ``out``.
     """
     from pathlib import Path
 
     from sb3_guider.common.risk import ConstantRisk
     from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk
 
-    scenarios = ScenarioSet(world, trials, block=TEST_BLOCKS[world])
+    scenarios = ScenarioSet(world, trials, block=TEST_BLOCKS[world], offset=offset)
     methods: dict[str, Callable[[], Any]] = {
         "evolved": lambda: deploy_unchecked(program),
         "ada": lambda: AdaRisk(),
         f"constant {constant_alpha:g}": lambda: ConstantRisk(constant_alpha),
         "art": lambda: ARTRisk(),
     }
+    if not with_art:
+        del methods["art"]
     per_checkpoint: dict[str, list[Episodes]] = {name: [] for name in methods}
     for checkpoint in checkpoints:
         runner = EpisodeRunner([checkpoint], scenarios)
@@ -915,10 +923,11 @@ def prove(
         "episodes_per_method": len(scores["evolved"]),
         "table": table,
         "evolved_minus": paired,
+        "episode_scores": {key: [round(float(x), 6) for x in v] for key, v in scores.items()},
     }
     if out is not None:
         Path(out).mkdir(parents=True, exist_ok=True)
-        (Path(out) / "proof.json").write_text(dumps(result))
+        (Path(out) / filename).write_text(dumps(result))
     return result
 
 
@@ -950,6 +959,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     proof.add_argument("--checkpoints", nargs="+", required=True)
     proof.add_argument("--trials", type=int, default=4)
     proof.add_argument("--out", default=None)
+    proof.add_argument("--offset", type=int, default=0, help="first test seed per condition (a replication)")
+    proof.add_argument("--no-art", action="store_true", help="leave ART-IQN out")
+    proof.add_argument("--name", default="proof.json", help="file name of the result in --out")
     args = parser.parse_args(argv)
     if args.command == "search":
         run_search(
@@ -969,7 +981,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 constant = constant_value(by_name["best-constant"]["source"])
         if program is None or constant is None:
             parser.error("give --program and --constant, or --search with a finished search")
-        result = prove(args.env, program, float(constant), args.checkpoints, args.trials, args.out)
+        result = prove(
+            args.env, program, float(constant), args.checkpoints, args.trials, args.out, args.offset, not args.no_art,
+            args.name,
+        )  # fmt: skip
         print(dumps({"table": result["table"], "evolved_minus": result["evolved_minus"]}))
     return 0
 
