@@ -40,3 +40,25 @@ def test_other_settings_are_named_in_one_sentence(tmp_path):
         _check_resume(str(tmp_path), header(population=6, checkpoint="b.zip"))
     assert len(str(info.value)) < 250 and "\n" not in str(info.value)
     assert (tmp_path / CONFIG_FILE).exists()
+
+
+@pytest.mark.slow
+def test_a_rerun_with_the_same_settings_resumes_and_other_settings_are_named(tmp_path, capsys):
+    from guider_envs import ScenarioConfig
+    from sb3_guider import IQN, MultiRobotReplayBuffer, MultiRobotVecEnv
+
+    checkpoint = tmp_path / "iqn.zip"
+    env = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3), n_worlds=2, seed=0)
+    IQN("MultiRobotPolicy", env, replay_buffer_class=MultiRobotReplayBuffer, learning_starts=100, seed=0).learn(200).save(
+        checkpoint
+    )
+    out = tmp_path / "evolve"
+    argv = ["evolve", "--checkpoint", str(checkpoint), "--out", str(out), "--population", "3", "--trials", "1"]
+    argv += ["--max-steps", "20", "--workers", "1"]
+    assert main([*argv, "--generations", "1"]) == 0
+    assert main([*argv, "--generations", "2"]) == 0  # the header our check rebuilds is the one the search wrote
+    capsys.readouterr()
+    assert main([*argv, "--generations", "2", "--trials", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "holds a run with other settings (fitness." in err and "; use another --out or the same settings" in err
+    assert len(err.strip().splitlines()) == 1 and len(err) < 400
