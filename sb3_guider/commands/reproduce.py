@@ -110,6 +110,13 @@ def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="training seeds to run (a subset of the preset's)")
     parser.add_argument("--workers", type=int, default=None, help="worker processes of evolution and evaluation")
     parser.add_argument(
+        "--trials",
+        type=int,
+        default=None,
+        help="evaluate this many trials per condition instead of the preset's (a shorter table on the first trials of "
+        "each condition: a later full evaluation plays only the rest)",
+    )
+    parser.add_argument(
         "--learner-process",
         action="store_true",
         help="train with the gradient updates in a second process (guider train --learner-process; not part of the "
@@ -255,6 +262,7 @@ def plan(
     seeds: Sequence[int],
     workers: int | None,
     learner_process: bool = False,
+    trials: int | None = None,
 ) -> list[Unit]:
     """
     The work units of a run, in execution order.
@@ -264,7 +272,11 @@ def plan(
     :param envs: Environments to run.
     :param seeds: Training seeds (a subset of the preset's).
     :param workers: Override of the evolution and evaluation worker counts.
+    :param learner_process: Train with the learner process.
+    :param trials: Override of the evaluation's trials per condition.
     """
+    if trials is not None and trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {trials}")
     units: list[Unit] = []
     distill, train, evolve, evaluate = (preset[s] for s in ("distill", "train", "evolve", "evaluate"))
     for env in envs:
@@ -342,7 +354,9 @@ def plan(
         folder = root / "eval"
         argv = ["evaluate", "--protocol", evaluate["protocol"][env], "--out", str(folder), "--no-progress"]
         argv += ["--workers", str(workers or evaluate.get("workers", 1))]
-        argv += _flags(evaluate, {"trials": "--trials", "chunk_size": "--chunk-size"})
+        argv += _flags(
+            {**evaluate, "trials": trials or evaluate.get("trials")}, {"trials": "--trials", "chunk_size": "--chunk-size"}
+        )
         inputs = [Path(evaluate["protocol"][env])]
         rows = {label: (name, run, label == "GUIDER") for label, (name, run) in EVALUATED_METHODS.items()}
         if veto:
@@ -615,7 +629,7 @@ def reproduce_main(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     out = Path(args.out or Path("results") / str(preset.get("name", preset_path.stem)))
-    units = plan(preset, out, envs, seeds, args.workers, learner_process=args.learner_process)
+    units = plan(preset, out, envs, seeds, args.workers, learner_process=args.learner_process, trials=args.trials)
     stages = set(args.stages or STAGES)
     selected = [u for u in units if u.stage in stages]
     log = StageLog(out / "stages.json")

@@ -339,3 +339,15 @@ def test_a_safety_section_adds_the_privileged_distillation_and_the_veto_rows(tmp
 def test_bad_safety_sections_are_rejected(tmp_path, changes, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         load_reproduce_preset(str(_preset(tmp_path, **changes)))
+
+
+def test_trials_override_shortens_only_the_evaluation(tmp_path):
+    preset, _ = load_reproduce_preset(str(_preset(tmp_path)))
+    full = {unit.key: unit for unit in plan(preset, tmp_path / "run", ["maritime"], [0], None)}
+    short = {unit.key: unit for unit in plan(preset, tmp_path / "run", ["maritime"], [0], None, trials=7)}
+    argv = short["maritime/evaluate"].argv
+    assert argv[argv.index("--trials") + 1] == "7"
+    assert full["maritime/evaluate"].argv[full["maritime/evaluate"].argv.index("--trials") + 1] == "1"
+    assert all(short[key].argv == full[key].argv for key in full if key != "maritime/evaluate")
+    with pytest.raises(ValueError, match="--trials"):
+        plan(preset, tmp_path / "run", ["maritime"], [0], None, trials=0)

@@ -23,7 +23,7 @@ train:
   percentile: 90
   checkpoint_every: 500000
 safety:
-  snapshots: 60000         # labelled robot states per round, over the protocol's mix of 3-12 robots
+  snapshots: 30000         # labelled robot states per round (and a quarter as many held out), 3-12 robots
   rounds: 2
   epochs: 20
   alpha: 0.25              # CVaR level the behaviour acts on while its states are collected
