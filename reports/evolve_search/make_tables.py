@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from sb3_guider.evolution.compare import ADA_PROGRAM, per_call_microseconds, situation_alphas
+from sb3_guider.evolution.search import paired_bootstrap
 from sb3_guider.evolution.validation import deploy_unchecked
 
 HERE = Path(__file__).resolve().parent
@@ -78,6 +79,17 @@ def world_tables(world: str) -> str:
                 f"{pct(row['tsr']['sd'])} | {pct(row['cr']['mean'])} ± {pct(row['cr']['sd'])} | "
                 f"{row['act']['mean']:.1f} ± {row['act']['sd']:.1f} | {d} |"
             )
+    parts = [folder / "proof_seeds01.json", folder / "proof_replication.json"]
+    if all(p.exists() for p in parts):
+        runs = [json.loads(p.read_text()) for p in parts]
+        names = [n for n in runs[0]["episode_scores"] if n != "evolved"]
+        pooled = {n: [x for r in runs for x in r["episode_scores"][n]] for n in ["evolved", *names]}
+        lines += ["", f"Pooled test seeds 0–5 ({len(pooled['evolved'])} paired episodes per comparison; seeds 0–1 replayed "
+                  "with per-episode scores, identical to `proof.json`):", "", "| evolved minus | mean [95 % CI] | SE |",
+                  "|---|---|---|"]  # fmt: skip
+        for n in names:
+            ci = paired_bootstrap(pooled["evolved"], pooled[n])
+            lines.append(f"| {n} | {ci['mean']:+.3f} [{ci['low']:+.3f}, {ci['high']:+.3f}] | {ci['se']:.3f} |")
     winner = next(f for f in finals["finalists"] if f["name"] == finals["winner"])["source"]
     evolved, ada = deploy_unchecked(winner), deploy_unchecked(ADA_PROGRAM)
     a, b = situation_alphas(evolved), situation_alphas(ada)
