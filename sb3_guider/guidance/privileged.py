@@ -68,7 +68,7 @@ class PrivilegedDistillConfig:
     epsilon: float = 0.05
     epochs: int = 20
     seed: int = 0
-    pgm: dict[str, Any] = field(default_factory=lambda: {"d_model": 64, "n_layers": 2, "d_ff": 128, "safety_pos_weight": 5.0})
+    pgm: dict[str, Any] = field(default_factory=lambda: {"d_model": 64, "n_layers": 2, "d_ff": 128, "safety_pos_weight": 20.0})
     teacher: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

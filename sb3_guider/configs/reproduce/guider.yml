@@ -24,7 +24,7 @@ train:
   checkpoint_every: 500000
 safety:
   snapshots: 30000         # labelled robot states per round (and a quarter as many held out), 3-12 robots
-  rounds: 2
+  rounds: 1                # one DAgger round (the preset of a longer session: 2)
   epochs: 20
   alpha: 0.25              # CVaR level the behaviour acts on while its states are collected
   seed: 0
