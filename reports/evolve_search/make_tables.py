@@ -79,13 +79,16 @@ def world_tables(world: str) -> str:
                 f"{pct(row['tsr']['sd'])} | {pct(row['cr']['mean'])} ± {pct(row['cr']['sd'])} | "
                 f"{row['act']['mean']:.1f} ± {row['act']['sd']:.1f} | {d} |"
             )
-    parts = [folder / "proof_seeds01.json", folder / "proof_replication.json"]
+    first = folder / "proof_seeds01.json"
+    if not first.exists() and proof_path.exists() and "episode_scores" in json.loads(proof_path.read_text()):
+        first = proof_path  # the proof kept its per-episode scores itself
+    parts = [first, folder / "proof_replication.json"]
     if all(p.exists() for p in parts):
         runs = [json.loads(p.read_text()) for p in parts]
-        names = [n for n in runs[0]["episode_scores"] if n != "evolved"]
+        names = [n for n in runs[0]["episode_scores"] if n != "evolved" and all(n in r["episode_scores"] for r in runs)]
         pooled = {n: [x for r in runs for x in r["episode_scores"][n]] for n in ["evolved", *names]}
-        lines += ["", f"Pooled test seeds 0–5 ({len(pooled['evolved'])} paired episodes per comparison; seeds 0–1 replayed "
-                  "with per-episode scores, identical to `proof.json`):", "", "| evolved minus | mean [95 % CI] | SE |",
+        lines += ["", f"Pooled test seeds 0–5 ({len(pooled['evolved'])} paired episodes per comparison; seeds 0–1 from "
+                  f"`{first.name}`, seeds 2–5 from `proof_replication.json`):", "", "| evolved minus | mean [95 % CI] | SE |",
                   "|---|---|---|"]  # fmt: skip
         for n in names:
             ci = paired_bootstrap(pooled["evolved"], pooled[n])
