@@ -254,6 +254,7 @@ def run_distill(args: argparse.Namespace) -> dict[str, Any]:
             curriculum=paper_curriculum(currents=args.env == "maritime"),
             world=args.env,
             seed=args.seed,
+            progress=progress,
         )
         save_snapshots(snaps, snap_path)
         return {"n_snapshots": len(snaps)}

@@ -156,6 +156,7 @@ def collect_snapshots(
     max_steps: int = 500,
     seed: int = 0,
     max_decisions: int | None = None,
+    progress: bool = False,
 ) -> list[Snapshot]:
     """
     Run ``behaviour`` through the scenarios of each curriculum stage and record deduplicated snapshots.
@@ -175,6 +176,7 @@ def collect_snapshots(
     :param max_steps: Episode cap (decisions).
     :param seed: Master seed (scenarios, recording and exploration).
     :param max_decisions: Safety cap on batched steps per stage (default ``50 * share / (record_prob * n_worlds) + 1000``).
+    :param progress: Show a tqdm bar of the snapshots kept.
     :return: Snapshots in collection order.
     """
     from guider_envs import WORLD_PHYSICS
@@ -195,6 +197,11 @@ def collect_snapshots(
     seen: set[str] = set()
     out: list[Snapshot] = []
     shares = np.diff(np.linspace(0, n_snapshots, len(scenarios) + 1).round().astype(int))
+    bar: Any = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_snapshots, desc="snapshots", unit="snapshot")
     for stage, (scenario, share) in enumerate(zip(scenarios, shares, strict=True)):
         cap = max_decisions if max_decisions is not None else int(50 * share / (record_prob * n_worlds)) + 1000
         env = BatchedWorld(n_worlds, scenario, physics, max_steps=max_steps, seed=np.random.SeedSequence([seed, stage]))
@@ -218,6 +225,8 @@ def collect_snapshots(
                     seen.add(key)
                     out.append(snap)
                     taken += 1
+                    if bar is not None:
+                        bar.update(1)
             actions = np.full(active.shape, 4, dtype=np.int64)
             if flat.size:
                 actions[active] = _act(policy, flat, epsilon, rng)
@@ -226,6 +235,8 @@ def collect_snapshots(
             if done.size:
                 env.reset_worlds(done)
                 obs = env.observe()
+    if bar is not None:
+        bar.close()
     return out
 
 

@@ -138,3 +138,14 @@ def test_behaviour_specs():
         make_behaviour("nope")
     snaps = collect_snapshots("planner", 20, curriculum=[ScenarioConfig()], n_worlds=1, seed=0)
     assert len(snaps) == 20 and snaps[0].meta["behaviour"] == "planner"
+
+
+def test_snapshot_collection_shows_a_progress_bar(capsys):
+    from sb3_guider.guidance import collect_snapshots
+
+    snaps = collect_snapshots("random", 30, n_worlds=2, seed=0, progress=True)
+    assert len(snaps) == 30
+    err = capsys.readouterr().err
+    assert "snapshots" in err and "30/30" in err
+    collect_snapshots("random", 10, n_worlds=2, seed=0)
+    assert capsys.readouterr().err == ""
