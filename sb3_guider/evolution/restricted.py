@@ -573,13 +573,14 @@ def compile_program(source: str, filename: str = "<risk_alpha>") -> Callable[[Si
 # ------------------------------------------------------------------------------------------- test situations
 
 
-#: The range of every field the worlds can produce, which the unit tests cover to the edges: goals anywhere on
-#: the 50 m map (diagonal 70.7 m; a goal is never beyond it), own and other robots' ground speeds up to the steering
-#: limit plus a strong superposition of vortex currents (edge speeds up to 10 m/s each), up to 5 + 5 perceived
+#: The range of every field the worlds can produce, which the unit tests cover to the edges: goals up to 150 m (the
+#: 50 m map's diagonal is 70.7 m, but currents carry robots off the map: 100.4 m was measured with random actions in
+#: 96 Maritime episodes of 12 robots), own and other robots' ground speeds up to 25 m/s (the steering limit plus a
+#: strong superposition of vortex currents, edge speeds up to 10 m/s each; 7.75 m/s was measured), up to 5 + 5 perceived
 #: objects anywhere from contact to the 15 m sensor edge, ``U(s)`` and the spread in return units (goal +50,
 #: collision -100: gaps up to a few hundred).
 WORLD_RANGES: dict[str, tuple[float, float]] = {
-    "goal_distance": (0.0, 72.0),
+    "goal_distance": (0.0, 150.0),
     "speed": (0.0, 25.0),
     "other_speed": (0.0, 25.0),
     "object_distance": (1.6, 15.0),
@@ -660,7 +661,7 @@ def random_situations(n: int, seed: int) -> list[RichSituation]:
     random ones drawn over the full ranges.
 
     Edges: nothing perceived (``min_clearance`` +inf), contact, goal reached, standing still, goals at 0, 60, 61, 65,
-    70.7 and 72 m, own and other speeds at 0, 2, 3, 3.05, 5, 12 and 25 m/s, 5 obstacles and 5 robots all at contact
+    70.7, 72, 100 and 150 m, own and other speeds at 0, 2, 3, 3.05, 5, 12 and 25 m/s, 5 obstacles and 5 robots all at contact
     distance and head-on at top speed, ``U(s)`` and spread at 0 and at their maximum. Random ones: 0 to 5 obstacles
     and robots inside the sensor, goals uniform over the map's range, speeds half uniform in [0, 3] m/s and half
     log-uniform up to the maximum, network fields uniform over their ranges.
@@ -716,7 +717,7 @@ def random_situations(n: int, seed: int) -> list[RichSituation]:
         observation(5, 5, goal_max, speed_max, 1.6, 1.9, other_max, head_on=True),  # crowded, head-on, top speeds
         observation(5, 5, 65.0, 12.0, 1.6, 15.0, 12.0),  # crowded at strong-current speeds
     ]
-    for goal in (0.0, 60.0, 61.0, 65.0, 70.7, goal_max):
+    for goal in (0.0, 60.0, 61.0, 65.0, 70.7, 72.0, 100.0, goal_max):
         edge_obs.append(observation(2, 2, goal, 1.0, 2.0))
     for speed in (0.0, 2.0, 3.0, 3.05, 5.0, 12.0, speed_max):
         edge_obs.append(observation(2, 2, 30.0, speed, 2.0, other=speed))
