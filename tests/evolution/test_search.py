@@ -178,3 +178,13 @@ def test_episode_runner_plays_every_candidate_on_the_same_episodes(checkpoint):
     np.testing.assert_array_equal(runner.run_program(ADA_PROGRAM).scores, ada.scores)  # deterministic
     rich = runner.run_program(SEEDS["art_uncertainty"])  # reads U(s): the policy hands over its quantiles
     assert len(rich.scores) == 4
+
+
+@pytest.mark.slow
+def test_a_function_that_fails_at_deployment_never_stops_an_evaluation(checkpoint):
+    from sb3_guider.common.risk_adapters import AdaRisk, FunctionRisk
+
+    runner = EpisodeRunner([checkpoint], ScenarioSet("maritime", 1, robots=(3,), max_steps=30))
+    with pytest.warns(RuntimeWarning, match="raised.*ada-distance"):
+        failing = runner.run(lambda: FunctionRisk(lambda s: 1 / 0))
+    np.testing.assert_array_equal(failing.scores, runner.run(lambda: AdaRisk()).scores)  # the named fallback played
