@@ -108,3 +108,16 @@ def test_resume_after_kill_between_generations(validator, tmp_path):
             out=tmp_path / "run",
             validator=validator,
         )
+
+
+def test_a_deep_program_is_discarded_and_the_search_goes_on(validator, tmp_path):
+    # issue 26 (a): a sum of 300 terms used to raise RecursionError out of the validator and stop the search
+    seeds = tmp_path / "seeds"
+    seeds.mkdir()
+    (seeds / "a_deep.py").write_text("def risk_alpha(s):\n    return min(1.0, 0.0" + " + 0.001" * 300 + ")\n")
+    (seeds / "b_ada.py").write_text("def risk_alpha(s):\n    return max(0.001, min(1.0, s.min_clearance / 10.0))\n")
+    config = EvolutionConfig(population=3, generations=2, seed=0)
+    result = run_evolution(config, ProgramOperator(seeds), ToyFitness(), validator=validator)
+    rejected = [i for g in result.generations for i in g.discarded]
+    assert any(i.validation is not None and i.validation.rule == "too-deep" for i in rejected)
+    assert len(result.generations) == 2 and result.best.fitness is not None
