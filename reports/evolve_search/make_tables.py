@@ -100,7 +100,7 @@ def world_tables(world: str) -> str:
     table2 += [f"| {k} | {a[k]:.3f} | {b[k]:.3f} |" for k in a]
     table2 += ["", f"Winner: {per_call_microseconds(evolved, 2000):.1f} µs per call (one thread, in-process)."]
     (folder / "table2.md").write_text("\n".join(table2) + "\n")
-    lines += ["", "Table 2 of the winner:", "", *table2, "", "```python", winner.strip(), "```", ""]
+    lines += ["", "Table 2 of the winner:", "", *table2, "", "```text", winner.strip(), "```", ""]
     return "\n".join(lines)
 
 

@@ -796,7 +796,8 @@ def run_search(
     finals = rescore_finalists(chosen, heldout, reference="ada")
     total_seconds = time.perf_counter() - started
     winner = dict(chosen)[finals["winner"]][0]
-    (folder / "winner_risk_alpha.py").write_text(f"# winner of the held-out re-score: {finals['winner']}\n" + winner)
+    (folder / "winner").mkdir(exist_ok=True)  # best_risk_alpha.py: the file name the linters know as a program
+    (folder / "winner" / "best_risk_alpha.py").write_text(f"# winner of the held-out re-score: {finals['winner']}\n" + winner)
     summary = {
         "world": world,
         "noise": noise,
