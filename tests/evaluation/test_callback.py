@@ -51,7 +51,7 @@ def test_tensorboard_holds_sb3_guidance_rollout_and_eval_keys_and_the_figure(tmp
     model.learn(3000, callback=[guidance, evaluation], log_interval=1)  # 500 VecEnv steps of 6 slots
 
     (run,) = (tmp_path / "tb").iterdir()
-    assert run.name == "IQN_1"
+    assert run.name == "PGM-IQN_1"  # a PGM-guided run is named apart from plain IQN runs
     events = EventAccumulator(str(run), size_guidance={"images": 0, "scalars": 0})
     events.Reload()
     scalars, images = set(events.Tags()["scalars"]), set(events.Tags()["images"])
