@@ -138,7 +138,9 @@ HOSTILE = {
     "too-slow": (
         program("t = 0.0\nfor a in range(200):\n    for b in range(50):\n        t += 0.0\nreturn 0.5"),
         "sandbox",
-        {"too-slow"},
+        # ~0.5 ms a call: over the per-call limit, and on a slow or busy core the whole battery can reach the CPU
+        # limit first; either way the verdict is a rejection for slowness
+        {"too-slow", "cpu-time"},
     ),
 }
 
