@@ -133,7 +133,7 @@ HOSTILE = {
             "        for c in objs:\n            for d in objs:\n                t += 0.0\nreturn 0.5"
         ),
         "sandbox",
-        {"too-slow"},
+        {"too-slow", "cpu-time"},  # as "too-slow" below: the battery's CPU limit may come first on a busy core
     ),
     "too-slow": (
         program("t = 0.0\nfor a in range(200):\n    for b in range(50):\n        t += 0.0\nreturn 0.5"),
