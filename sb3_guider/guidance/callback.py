@@ -43,6 +43,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs
 
 from sb3_guider.guidance.mixing import MIX_MODES, MixMode, UncertaintyTrigger, linear_lambda, mix_q
 from sb3_guider.guidance.pgm import BRANCH_COARSE, BRANCH_FINE, BRANCH_NONE, NumpyPGM, PolicyGuidanceModel
+from sb3_guider.guidance.veto import SafetyVeto
 from sb3_guider.iqn.policies import IQNPolicy, quantile_uncertainty
 
 
@@ -172,8 +173,6 @@ class PGMGuidance(BaseCallback):
             guided = mix_q(q_values, prior, weights, self.mode)
             self._fire, self._prior = fire, prior.cpu().numpy()
             if self.veto_threshold is not None:
-                from sb3_guider.guidance.veto import SafetyVeto
-
                 allowed = np.ones(q_values.shape, dtype=bool)  # (B, A); inactive rows untouched
                 probability = self.numpy_pgm.collision_probability(obs[active].cpu().numpy())
                 allowed[active] = SafetyVeto.allowed_actions(probability, self.veto_threshold)

@@ -172,7 +172,8 @@ class SimulatorTeacher:
         start_dist = world.goal_distances[worlds, robots]  # (E,)
         collided = np.zeros(n_k, dtype=bool)
         reached_at = np.full(n_k, np.inf)
-        ego_dist = np.repeat(start_dist, 9 * n_c)
+        copy_start = np.repeat(start_dist, 9 * n_c)  # (K,)
+        ego_dist = copy_start.copy()
         for t in range(cfg.horizon):
             if not rollout.active[rows, ego].any():
                 break
@@ -185,7 +186,7 @@ class SimulatorTeacher:
             moving = result.acted[rows, ego]
             ego_dist = np.where(moving, rollout.goal_distances[rows, ego], ego_dist)
         arrived = np.isfinite(reached_at)
-        progress = np.where(arrived, np.repeat(start_dist, 9 * n_c), np.repeat(start_dist, 9 * n_c) - ego_dist)
+        progress = np.where(arrived, copy_start, copy_start - ego_dist)
         score = (
             progress
             - cfg.collision_penalty * collided
