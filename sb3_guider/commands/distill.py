@@ -77,6 +77,10 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
         "of the behaviour under round r-1's safety veto)"
     )  # fmt: skip
     parser.add_argument("--alpha", type=float, default=0.25, help="CVaR level of the behaviour (simulator teacher)")
+    parser.add_argument(
+        "--safety-pos-weight", type=float, default=20.0, help="weight of a colliding (state, action) pair in the "
+        "safety head's cross-entropy (simulator teacher; collisions are rare, 0.3-1 %% of the pairs)"
+    )  # fmt: skip
     parser.add_argument("--llm-model", default="gpt-4o-mini", help="model of the llm teacher")
     parser.add_argument("--llm-base-url", default=None, help="OpenAI-compatible endpoint (e.g. http://localhost:11434/v1)")
     parser.add_argument("--llm-api-key-env", default="OPENAI_API_KEY", help="environment variable holding the API key")
@@ -361,6 +365,9 @@ def run_privileged(args: argparse.Namespace) -> dict[str, Any]:
         )
     if not 0.0 < args.alpha <= 1.0:
         raise ValueError(f"--alpha must be in (0, 1], got {args.alpha}")
+    if not args.safety_pos_weight > 0.0:
+        raise ValueError(f"--safety-pos-weight must be > 0, got {args.safety_pos_weight}")
+    pgm = {**PrivilegedDistillConfig().pgm, "safety_pos_weight": args.safety_pos_weight}
     config = PrivilegedDistillConfig(
         world=args.env,
         rounds=args.rounds,
@@ -368,6 +375,7 @@ def run_privileged(args: argparse.Namespace) -> dict[str, Any]:
         alpha=args.alpha,
         epochs=args.epochs,
         seed=args.seed,
+        pgm=pgm,
     )
     report = distill_privileged(args.out, args.behaviour, config, progress=not args.no_progress)
     safety = report["safety"]

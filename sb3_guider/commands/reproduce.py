@@ -68,7 +68,7 @@ PRESET_SECTIONS: dict[str, set[str]] = {
 #: Optional sections: ``safety`` distils the privileged simulator teacher into a PGM with a safety head on the
 #: Phase-1 policy's own states (``guider distill --teacher simulator``); GUIDER then deploys its collision veto.
 OPTIONAL_SECTIONS: dict[str, set[str]] = {
-    "safety": {"snapshots", "rounds", "epochs", "alpha", "seed", "checkpoint_seed", "veto_threshold"},
+    "safety": {"snapshots", "rounds", "epochs", "alpha", "pos_weight", "seed", "checkpoint_seed", "veto_threshold"},
 }
 #: Table 3 rows and the ablations: label -> (evaluation registry name, the training run it needs or None).
 EVALUATED_METHODS: dict[str, tuple[str, str | None]] = {
@@ -324,6 +324,7 @@ def plan(
                 "rounds": "--rounds",
                 "epochs": "--epochs",
                 "alpha": "--alpha",
+                "pos_weight": "--safety-pos-weight",
                 "seed": "--seed",
             }
             argv += ["--no-progress", *_flags(safety, flags)]

@@ -310,12 +310,13 @@ def test_readme_table3_puts_the_paper_beside_the_run_and_gives_tsr_per_seed(tmp_
 
 
 def test_a_safety_section_adds_the_privileged_distillation_and_the_veto_rows(tmp_path):
-    preset, _ = load_reproduce_preset(str(_preset(tmp_path, safety={"snapshots": 300, "rounds": 2, "veto_threshold": 0.4})))
+    preset, _ = load_reproduce_preset(str(_preset(tmp_path, safety={"snapshots": 300, "rounds": 2, "pos_weight": 5, "veto_threshold": 0.4})))
     units = {unit.key: unit for unit in plan(preset, tmp_path / "run", ["maritime"], [0], None)}
     safety = units["maritime/safety"]
     assert safety.argv[:3] == ["distill", "--teacher", "simulator"]
     assert str(tmp_path / "run" / "maritime" / "train" / "pgm_iqn_s0" / "final_model.zip") in safety.argv
     assert ["--rounds", "2"] == safety.argv[safety.argv.index("--rounds") : safety.argv.index("--rounds") + 2]
+    assert safety.argv[safety.argv.index("--safety-pos-weight") + 1] == "5"
     argv = units["maritime/evaluate"].argv
     specs = [json.loads(argv[i + 1]) for i, a in enumerate(argv) if a == "--method-json"]
     by_label = {spec["label"]: spec for spec in specs}

@@ -61,3 +61,19 @@ def test_cli_needs_an_iqn_behaviour(tmp_path, capsys):
     code = main(["distill", "--teacher", "simulator", "--behaviour", "iapf", "--out", str(tmp_path)])
     assert code == 2
     assert "IQN checkpoint" in capsys.readouterr().err
+
+
+def test_cli_passes_the_safety_pos_weight_and_refuses_a_bad_one(tmp_path, checkpoint, capsys, monkeypatch):
+    seen = {}
+
+    def fake(out, behaviour, config, progress):  # records what the CLI builds, skips the collection
+        seen["config"] = config
+        safety = {"n_states": 1, "auc": 0.5, "brier": 0.0, "precision": 0.0, "recall": 0.0, "threshold": 0.5}
+        return {"safety": safety, "fine_coverage": 0.0, "fine_accuracy": 0.0}
+
+    monkeypatch.setattr("sb3_guider.guidance.privileged.distill_privileged", fake)
+    argv = ["distill", "--teacher", "simulator", "--behaviour", checkpoint, "--out", str(tmp_path)]
+    assert main([*argv, "--safety-pos-weight", "5"]) == 0
+    assert seen["config"].pgm["safety_pos_weight"] == 5.0 and seen["config"].pgm["d_model"] == 64
+    assert main([*argv, "--safety-pos-weight", "0"]) == 2
+    assert "--safety-pos-weight must be > 0" in capsys.readouterr().err

@@ -23,9 +23,10 @@ train:
   percentile: 90
   checkpoint_every: 500000
 safety:
-  snapshots: 30000         # labelled robot states per round (and a quarter as many held out), 3-12 robots
+  snapshots: 60000         # labelled robot states per round (and a quarter as many held out), 3-12 robots
   rounds: 1                # one DAgger round (the preset of a longer session: 2)
-  epochs: 20
+  epochs: 30
+  pos_weight: 5            # weight of a colliding (state, action) pair: 0.3-0.6 % of the pairs collide
   alpha: 0.25              # CVaR level the behaviour acts on while its states are collected
   seed: 0
   checkpoint_seed: 0       # whose PGM-IQN states are labelled
