@@ -9,8 +9,9 @@ from sb3_guider.common.buffers import (
     MultiRobotReplayBuffer,
 )
 from sb3_guider.common.risk import ConstantRisk, RiskAdapter
-from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk, FunctionRisk
+from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk
 from sb3_guider.common.vec_env import MultiRobotVecEnv, make_multi_robot_vec_env
+from sb3_guider.evolution.risk import FunctionRisk
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
 from sb3_guider.version import __version__

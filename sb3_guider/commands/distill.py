@@ -30,7 +30,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from sb3_guider.commands import StageLog, config_hash, file_digest
+from sb3_guider.common.stages import StageLog, config_hash, file_digest
 
 STAGES = ("collect", "label", "train", "validate")
 #: The paper's PGM validation (GUIDER, Sec. V): coverage / accuracy of each branch and the rejection rate, in %.

@@ -46,7 +46,7 @@ def import_reference_main(args: argparse.Namespace) -> int:
 
     import torch as th
 
-    from sb3_guider.commands import file_digest
+    from sb3_guider.common.stages import file_digest
     from sb3_guider.iqn.reference import convert_reference_iqn, read_reference_state_dict
 
     n_parameters = sum(value.numel() for value in read_reference_state_dict(args.pth).values())  # a wrong file: exit 2

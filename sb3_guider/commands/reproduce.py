@@ -51,8 +51,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from sb3_guider.commands import StageLog, config_hash, file_digest
 from sb3_guider.common.resources import shipped, shipped_names
+from sb3_guider.common.stages import StageLog, config_hash, file_digest
 
 STAGES = ("distill", "train", "safety", "evolve", "evaluate", "report")
 ALGORITHMS = ("iqn", "pgm_iqn", "ieqn")

@@ -60,9 +60,9 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_guider.commands import file_digest
 from sb3_guider.common.callbacks import LearningCurveCallback, TrainingProgressCallback
 from sb3_guider.common.resources import shipped, shipped_names
+from sb3_guider.common.stages import file_digest
 
 #: Preset keys that configure the run rather than the algorithm.
 RUN_KEYS = ("n_timesteps", "n_slots", "stage_steps")

@@ -57,7 +57,6 @@ import optuna
 from optuna.distributions import BaseDistribution
 from optuna.trial import FrozenTrial, TrialState
 
-from sb3_guider.commands import config_hash, file_digest
 from sb3_guider.commands.train import (
     RESERVED_KEYS,
     RUN_DEFAULTS,
@@ -69,6 +68,7 @@ from sb3_guider.commands.train import (
     timesteps_for,
 )
 from sb3_guider.common.resources import shipped, shipped_names
+from sb3_guider.common.stages import config_hash, file_digest
 from sb3_guider.evaluation.seeds import TUNING_HELDOUT_SEEDS, TUNING_SEEDS
 
 if TYPE_CHECKING:

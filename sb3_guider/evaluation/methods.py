@@ -25,9 +25,9 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from sb3_guider.baselines import IAPFController, RVOController
-from sb3_guider.commands import file_digest
 from sb3_guider.common.risk import ConstantRisk, RiskAdapter
 from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk
+from sb3_guider.common.stages import file_digest
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
 
@@ -146,7 +146,7 @@ _DIGESTS: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> dige
 
 def file_fingerprints(spec: MethodSpec) -> dict[str, str]:
     """
-    Digest (:func:`~sb3_guider.commands.file_digest`) of the content of every file a spec's arguments name (a string
+    Digest (:func:`~sb3_guider.common.stages.file_digest`) of the content of every file a spec's arguments name (a string
     argument that is the path of a file).
 
     :param spec: The method.

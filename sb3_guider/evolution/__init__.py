@@ -25,14 +25,8 @@ from sb3_guider.evolution.llm import LLMOperator, extract_code
 from sb3_guider.evolution.operators import Operator, OperatorResult, Parent, ProgramOperator, load_seed_library
 from sb3_guider.evolution.report import write_report
 from sb3_guider.evolution.restricted import ProgramRejected, check_static, compile_program
-from sb3_guider.evolution.validation import (
-    CachedValidator,
-    SandboxLimits,
-    ValidationResult,
-    load_validated,
-    validate_many,
-    validate_program,
-)
+from sb3_guider.evolution.risk import FunctionRisk, load_validated
+from sb3_guider.evolution.validation import CachedValidator, SandboxLimits, ValidationResult, validate_many, validate_program
 
 __all__ = [
     "CachedValidator",
@@ -40,6 +34,7 @@ __all__ = [
     "EvolutionResult",
     "FitnessFunction",
     "FitnessResult",
+    "FunctionRisk",
     "Generation",
     "Individual",
     "LLMOperator",

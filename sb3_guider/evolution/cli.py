@@ -61,7 +61,7 @@ def evolve_main(args: argparse.Namespace) -> int:
     :param args: Parsed ``guider evolve`` arguments.
     :return: Exit status.
     """
-    from sb3_guider.commands import check_model_file
+    from sb3_guider.common.stages import check_model_file
     from sb3_guider.evolution.fitness import DeploymentFitness
     from sb3_guider.evolution.ga import EvolutionConfig, run_evolution
     from sb3_guider.evolution.llm import PROMPT_ROOT, LLMOperator

@@ -13,9 +13,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from guider_envs.observation import ObstacleView, RobotView, Situation
-from sb3_guider.common.risk_adapters import FunctionRisk
 from sb3_guider.evolution.fitness import DeploymentFitness
-from sb3_guider.evolution.validation import load_validated
+from sb3_guider.evolution.risk import FunctionRisk, load_validated
 
 #: Ada-IQN's rule (Lin et al.): CVaR level proportional to the clearance below 10 m.
 ADA_PROGRAM = "def risk_alpha(s):\n    d = s.min_clearance\n    return 1.0 if d >= 10.0 else max(0.001, d / 10.0)\n"

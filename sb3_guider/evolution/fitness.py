@@ -15,13 +15,12 @@ from collections.abc import Sequence
 from typing import Any
 
 from guider_envs import ScenarioError, generate_scenario, resolve_world
-from sb3_guider.common.risk_adapters import FunctionRisk
 from sb3_guider.evaluation import Condition, MethodSpec, Protocol, evaluate, register_method
 from sb3_guider.evaluation.methods import RiskAdaptedModel
 from sb3_guider.evaluation.seeds import EVOLUTION_SEEDS
 from sb3_guider.evolution.ga import FitnessResult, program_hash
 from sb3_guider.evolution.restricted import compile_program, random_situations
-from sb3_guider.evolution.validation import load_validated
+from sb3_guider.evolution.risk import FunctionRisk, load_validated
 from sb3_guider.iqn import IQN
 
 #: Seconds per decision of the worlds (10 x 0.05 s).
@@ -32,7 +31,7 @@ def make_evolved_iqn(checkpoint: str, source: str, device: str = "cpu") -> RiskA
     """
     Factory ``iqn-evolved``: the IQN checkpoint acting on CVaR with an evolved program as its risk adapter.
 
-    The program goes through :func:`~sb3_guider.evolution.validation.load_validated` (the deployment path).
+    The program goes through :func:`~sb3_guider.evolution.risk.load_validated` (the deployment path).
 
     :param checkpoint: Path of the Phase-1 IQN checkpoint.
     :param source: The program text.

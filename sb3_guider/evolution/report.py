@@ -1,5 +1,5 @@
 """The report of a search: fitness per generation (JSON and a plot), the best's lineage, the discarded share and
-the best program as a ``.py`` file that :func:`~sb3_guider.evolution.validation.load_validated` deploys."""
+the best program as a ``.py`` file that :func:`~sb3_guider.evolution.risk.load_validated` deploys."""
 
 from __future__ import annotations
 

@@ -40,7 +40,8 @@ from sb3_guider.evaluation.seeds import EVALUATION_SEEDS, EVOLUTION_SEEDS
 from sb3_guider.evolution.ga import FitnessResult, program_hash
 from sb3_guider.evolution.operators import _is_number_value
 from sb3_guider.evolution.restricted import FUNCTION_NAME, random_situations
-from sb3_guider.evolution.validation import CachedValidator, ValidationResult, deploy_unchecked
+from sb3_guider.evolution.risk import deploy_unchecked
+from sb3_guider.evolution.validation import CachedValidator, ValidationResult
 
 #: Seed blocks inside EVOLUTION_SEEDS: ``block + 1000 * robots + trial`` (the old 12-robot fitness used the start).
 SEARCH_BLOCK = EVOLUTION_SEEDS.start + 100_000

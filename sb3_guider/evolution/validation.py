@@ -27,14 +27,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from sb3_guider.common.risk_adapters import FunctionRisk
 from sb3_guider.evolution.restricted import (
-    QUANTILE_FIELDS,
-    RICH_FIELDS,
     ProgramRejected,
     check_static,
     compile_program,
-    program_fields,
 )
 
 _CHILD_SCRIPT = Path(__file__).with_name("restricted.py")
@@ -243,37 +239,3 @@ def _read_source(path_or_source: str | os.PathLike[str]) -> tuple[str, str]:
         path = Path(path_or_source)
         return path.read_text(), str(path)
     return str(path_or_source), "<risk_alpha>"
-
-
-def load_validated(path_or_source: str | os.PathLike[str], limits: SandboxLimits | None = None, **kwargs: Any) -> FunctionRisk:
-    """
-    Deploy an untrusted program safely: validate it, then compile it with the restricted compiler and guards.
-
-    The returned adapter calls the guarded function in-process (microseconds per call); the child-process limits
-    do not apply there, which is why the program must pass them first.
-
-    :param path_or_source: A ``.py`` file or the program text.
-    :param limits: Child-process limits of the validation.
-    :param kwargs: Passed to :class:`~sb3_guider.common.risk_adapters.FunctionRisk` (``min_alpha``, ``physics``).
-    :raises ValueError: the program failed validation (the message names the rule and layer).
-    """
-    source, filename = _read_source(path_or_source)
-    verdict = validate_program(source, limits)
-    if not verdict.ok:
-        raise ValueError(f"{filename} failed validation ({verdict.layer} layer, rule {verdict.rule}): {verdict.message}")
-    return deploy_unchecked(source, filename, **kwargs)
-
-
-def deploy_unchecked(source: str, filename: str = "<risk_alpha>", **kwargs: Any) -> FunctionRisk:
-    """
-    The deployment adapter of a program that has passed :func:`validate_program` already (the search holds the
-    verdicts): restricted compile, and rich views / quantiles exactly when the program reads such fields.
-
-    :param source: The validated program.
-    :param filename: Name in tracebacks.
-    :param kwargs: Passed to :class:`~sb3_guider.common.risk_adapters.FunctionRisk`.
-    """
-    used = program_fields(source)
-    kwargs.setdefault("rich", bool(used & RICH_FIELDS))
-    kwargs.setdefault("needs_quantiles", bool(used & QUANTILE_FIELDS))
-    return FunctionRisk(compile_program(source, filename=filename), **kwargs)

@@ -114,7 +114,7 @@ def distill_privileged(
     :param log: Where the stage lines go.
     :return: The validation report.
     """
-    from sb3_guider.commands import StageLog, config_hash, file_digest
+    from sb3_guider.common.stages import StageLog, config_hash, file_digest
     from sb3_guider.guidance.pgm import (
         PGMConfig,
         PolicyGuidanceModel,

@@ -25,7 +25,6 @@ from stable_baselines3.common.type_aliases import (
 from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update, safe_mean
 
 from sb3_guider.common.buffers import is_multi_robot_n_step, multi_robot_n_step_buffer, sample_batches
-from sb3_guider.common.learner_process import LearnerProcess
 from sb3_guider.common.risk import RiskAdapter
 from sb3_guider.iqn.explicit_backward import (
     AdamState,
@@ -34,6 +33,7 @@ from sb3_guider.iqn.explicit_backward import (
     adam_state_for,
     explicit_backward_for,
 )
+from sb3_guider.iqn.learner_process import LearnerProcess
 from sb3_guider.iqn.policies import (
     CnnPolicy,
     ImplicitQuantileNetwork,
@@ -142,7 +142,7 @@ class IQN(OffPolicyAlgorithm):
     :param log_uncertainty: Log ``rollout/uncertainty_mean`` (GUIDER's ``U(s)``, one extra forward pass per step)
     :param learner_process: Run the gradient updates in a second process, overlapped with acting and the simulator
         (uses two cores; acting then uses parameters one update round old). See
-        :mod:`sb3_guider.common.learner_process`.
+        :mod:`sb3_guider.iqn.learner_process`.
     :param explicit_backward: Compute the update's forward and backward passes with the hand-written backward of
         :mod:`sb3_guider.iqn.explicit_backward` (the same gradients as autograd, in less time: README, Performance)
         where the network is one it covers (the default networks of ``MlpPolicy`` and ``MultiRobotPolicy``);

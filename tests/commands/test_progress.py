@@ -3,8 +3,8 @@ unit's hash, is dropped at run time) and keeps bars out of the log files of unit
 
 from pathlib import Path
 
-from sb3_guider.commands import StageLog
 from sb3_guider.commands import reproduce as rep
+from sb3_guider.common.stages import StageLog
 
 
 def test_a_unit_run_alone_shows_its_own_bar(tmp_path, monkeypatch, capsys):

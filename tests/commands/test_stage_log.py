@@ -1,6 +1,6 @@
 import json
 
-from sb3_guider.commands import StageLog
+from sb3_guider.common.stages import StageLog
 
 
 def test_two_logs_on_one_file_keep_each_others_entries(tmp_path):

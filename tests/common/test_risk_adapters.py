@@ -9,7 +9,8 @@ import pytest
 
 from guider_envs import Situation
 from sb3_guider.common.risk import RiskAdapter
-from sb3_guider.common.risk_adapters import FALLBACK_RULE, AdaRisk, ARTRisk, FunctionRisk
+from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk
+from sb3_guider.evolution.risk import FALLBACK_RULE, FunctionRisk
 
 
 def obs_with(obstacles=(), robots=()):

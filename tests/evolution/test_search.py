@@ -14,6 +14,7 @@ from sb3_guider.evolution import CachedValidator, EvolutionConfig, ProgramOperat
 from sb3_guider.evolution.compare import ADA_PROGRAM
 from sb3_guider.evolution.operators import PARAMETRIC_SEEDS
 from sb3_guider.evolution.restricted import random_situations
+from sb3_guider.evolution.risk import deploy_unchecked
 from sb3_guider.evolution.search import (
     HELDOUT_BLOCK,
     TEST_BLOCKS,
@@ -30,7 +31,6 @@ from sb3_guider.evolution.search import (
     substitute,
     tunable_constants,
 )
-from sb3_guider.evolution.validation import deploy_unchecked
 
 SEEDS = dict(PARAMETRIC_SEEDS)
 
@@ -182,7 +182,8 @@ def test_episode_runner_plays_every_candidate_on_the_same_episodes(checkpoint):
 
 @pytest.mark.slow
 def test_a_function_that_fails_at_deployment_never_stops_an_evaluation(checkpoint):
-    from sb3_guider.common.risk_adapters import AdaRisk, FunctionRisk
+    from sb3_guider.common.risk_adapters import AdaRisk
+    from sb3_guider.evolution.risk import FunctionRisk
 
     runner = EpisodeRunner([checkpoint], ScenarioSet("maritime", 1, robots=(3,), max_steps=30))
     with pytest.warns(RuntimeWarning, match="raised.*ada-distance"):

@@ -10,7 +10,6 @@ import pytest
 from RestrictedPython import compile_restricted_exec
 
 from guider_envs import decode_situation
-from sb3_guider.common.risk_adapters import FunctionRisk
 from sb3_guider.evolution import SandboxLimits, load_seed_library, load_validated, validate_program
 from sb3_guider.evolution.restricted import (
     MAX_DEPTH,
@@ -20,6 +19,7 @@ from sb3_guider.evolution.restricted import (
     random_situations,
     syntax_depth,
 )
+from sb3_guider.evolution.risk import FunctionRisk
 
 # Child limits small enough that the bombs are stopped quickly.
 FAST = SandboxLimits(wall_seconds=8.0, cpu_seconds=1.0, memory_mb=128.0, n_situations=40)

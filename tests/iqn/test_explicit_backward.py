@@ -9,7 +9,6 @@ from stable_baselines3.common.logger import Logger
 from torch import nn
 
 from sb3_guider import MultiRobotReplayBuffer
-from sb3_guider.common.learner_process import _FlatParameters
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
 from sb3_guider.iqn import iqn as iqn_module
@@ -24,6 +23,7 @@ from sb3_guider.iqn.explicit_backward import (
     adam_state_for,
     explicit_backward_for,
 )
+from sb3_guider.iqn.learner_process import _FlatParameters
 from sb3_guider.iqn.policies import LayerWatch
 from sb3_guider.iqn.utils import quantile_huber_loss
 from tests.iqn.test_iqn import _one_thread, multi_robot_venv  # noqa: F401  (_one_thread: an autouse fixture)

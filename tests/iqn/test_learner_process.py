@@ -9,9 +9,9 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import CheckpointCallback
 
 from sb3_guider import MultiRobotReplayBuffer
-from sb3_guider.common.learner_process import _FlatParameters, _put, _rows_since, _take, storage_arrays
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
+from sb3_guider.iqn.learner_process import _FlatParameters, _put, _rows_since, _take, storage_arrays
 from tests.cartpole import assert_learns_cartpole
 
 TINY = dict(torso_arch=[16], net_arch=[16])
