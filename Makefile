@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint type pytest pytest-all wheel-smoke bench format clean
+.PHONY: demo test lint type pytest pytest-all docs wheel-smoke bench format clean
 
 $(STAMP): setup.cfg pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,7 +22,7 @@ demo: $(STAMP)
 	$(VENV)/bin/guider demo --env terrestrial --out results/demo
 	$(VENV)/bin/guider reproduce --preset quick --env both --out results/quick
 
-test: lint type pytest
+test: lint type pytest docs
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
@@ -36,6 +36,11 @@ pytest: $(STAMP)
 
 pytest-all: $(STAMP)
 	$(PY) -m pytest -n 2 --durations=10
+
+# The documentation site (docs/, MyST pages and the autodoc API reference), warnings as errors; opens at
+# docs/_build/html/index.html.
+docs: $(STAMP)
+	$(VENV)/bin/sphinx-build -W --keep-going -q -b html docs docs/_build/html
 
 # A user's install: the wheel in a fresh venv, `guider demo` and a dry-run reproduce from outside the checkout (~1 min).
 wheel-smoke: $(STAMP)
