@@ -581,8 +581,8 @@ class ExplicitBackward:
         ``adam``'s tensors in place. Compiled (``compile=True``), the elementwise work of a step fuses into a few loops
         between the matrix products and nothing runs in Python between them; the observations of all the steps are
         preprocessed and Adam's step scalars computed before the first, so that between two steps there is only the
-        next call (what runs between two compiled steps costs far more than alone: see the README's Performance
-        section). The gradients are not written into ``.grad``.
+        next call (what runs between two compiled steps costs far more than alone: see ``docs/performance.md``,
+        "Where a compiled step goes"). The gradients are not written into ``.grad``.
 
         :param obs: Observations, ``n_steps * batch_size`` of them
         :param actions: Actions taken, shape ``(n_steps * batch_size, 1)``

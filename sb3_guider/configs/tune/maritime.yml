@@ -1,7 +1,7 @@
 # A real study of PGM-IQN's guidance settings on the Maritime curriculum (GUIDER Eq. 2-4; the paper fixes
 # P_thres = 90 after Fig. 6's 80/85/90/95 sweep, tau_f/tau_c from the PGM and lambda 1.0 -> 0.1).
 #   guider tune --config zoo_configs/tune/maritime.yml --pgm results/distill/pgm.pt --out results/tune
-# Scale out: start the same command in more processes / on more machines with one --storage (see the README).
+# Scale out: start the same command in more processes / on more machines with one --storage (see docs/tune.md).
 # Every trial trains for the paper's full budget, so one trial costs as much as one `guider train` run.
 description: P_thres, tau_f, tau_c and the lambda schedule of PGM-IQN, Maritime, Eq. 5 on the evolution's scenario
 env: maritime
