@@ -1,4 +1,5 @@
 import configparser
+import re
 from pathlib import Path
 
 import pytest
@@ -94,3 +95,77 @@ def test_the_wheel_works_outside_the_checkout():
     )
     assert result.returncode == 0, result.stderr[-3000:]
     assert "wheel smoke: passed" in result.stderr
+
+
+#: Where the README and the docs may link outside the repository: well-known public project pages and the paper's code.
+ALLOWED_LINK_PREFIXES = (
+    "https://stable-baselines3.readthedocs.io",
+    "https://github.com/DLR-RM/rl-baselines3-zoo",
+    "https://optuna.org",
+    "https://github.com/lixuyang-m/GUIDER",
+)
+#: Backticked paths that start like this name files of the repository (others are run folders, e.g. ``results/``).
+REPOSITORY_PREFIXES = ("reports/", "zoo_configs/", "benchmarks/", "notebooks/", "sb3_guider/", "envs/", "docs/", "tests/")
+
+
+def _documents():
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _prose(text):
+    """the text outside fenced code blocks (commands in them may name files that a run creates)"""
+    return re.sub(r"^```.*?^```", "", text, flags=re.M | re.S)
+
+
+def documented_paths_missing(documents):
+    """links, images and backticked repository paths of ``documents`` that do not exist in the checkout"""
+    missing = []
+    for doc in documents:
+        text = doc.read_text()
+        targets = re.findall(r"\]\(([^)\s]+)\)", _prose(text)) + re.findall(r"^```\{image\}\s+(\S+)", text, flags=re.M)
+        for target in targets:
+            if not re.match(r"[a-z]+://", target) and not target.startswith("#"):
+                if not (doc.parent / target.split("#")[0]).exists():
+                    missing.append(f"{doc.name}: {target}")
+        for code in re.findall(r"`([^`\s]+)`", _prose(text)):
+            path = code.rstrip(".,;:")
+            placeholder = re.search(r"[<>*{}]|NAME|NNNN|\.\.\.|_build", path)
+            if path.startswith(REPOSITORY_PREFIXES) and not placeholder and not (ROOT / path).exists():
+                missing.append(f"{doc.name}: {path}")
+    return missing
+
+
+def external_links(documents):
+    links = []
+    for doc in documents:
+        for markdown_link, autolink in re.findall(r"\]\((https?://[^)\s]+)\)|<(https?://[^>\s]+)>", _prose(doc.read_text())):
+            links.append(f"{doc.name}: {markdown_link or autolink}")
+    return links
+
+
+def test_the_documented_paths_exist():
+    """every file the README and docs/ point to (links, images, `reports/...` paths) is in the repository"""
+    documents = _documents()
+    assert len(documents) >= 10 and (ROOT / "docs" / "index.md") in documents
+    assert documented_paths_missing(documents) == []
+
+
+def test_the_path_check_fails_on_a_missing_path(tmp_path):
+    doc = tmp_path / "page.md"
+    doc.write_text("See [the log](no_such_file.md) and `reports/no_such_folder/`; `results/x` is a run folder.\n")
+    assert documented_paths_missing([doc]) == ["page.md: no_such_file.md", "page.md: reports/no_such_folder/"]
+
+
+def test_the_docs_link_outside_only_to_public_project_pages(tmp_path):
+    outside = [link for link in external_links(_documents()) if not link.split(": ", 1)[1].startswith(ALLOWED_LINK_PREFIXES)]
+    assert outside == []
+    doc = tmp_path / "page.md"
+    doc.write_text("[notes](https://example.org/x) and <https://optuna.org>\n")
+    assert external_links([doc]) == ["page.md: https://example.org/x", "page.md: https://optuna.org"]
+
+
+def test_the_readme_is_short_and_the_docs_build_runs_in_make_test():
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 160
+    makefile = (ROOT / "Makefile").read_text()
+    assert re.search(r"^test:.*\bdocs\b", makefile, flags=re.M)
+    assert re.search(r"^docs:.*\n\t.*sphinx-build -W .*docs docs/_build/html", makefile, flags=re.M)
