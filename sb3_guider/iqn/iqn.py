@@ -144,7 +144,7 @@ class IQN(OffPolicyAlgorithm):
         (uses two cores; acting then uses parameters one update round old). See
         :mod:`sb3_guider.iqn.learner_process`.
     :param explicit_backward: Compute the update's forward and backward passes with the hand-written backward of
-        :mod:`sb3_guider.iqn.explicit_backward` (the same gradients as autograd, in less time: README, Performance)
+        :mod:`sb3_guider.iqn.explicit_backward` (the same gradients as autograd, in less time: ``docs/performance.md``)
         where the network is one it covers (the default networks of ``MlpPolicy`` and ``MultiRobotPolicy``);
         other networks, and ``False``, train through autograd.
     :param compile_update: With ``explicit_backward``, compile the whole gradient step with ``torch.compile``: TD
