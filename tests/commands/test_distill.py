@@ -1,21 +1,12 @@
 import json
 
 import pytest
-import torch as th
 
 from sb3_guider.cli import main
 from sb3_guider.commands.distill import PAPER_VALIDATION, format_summary
 from sb3_guider.guidance import PolicyGuidanceModel
 
 FILES = ("snapshots.npz", "labels.sqlite", "pgm.pt", "validation.json", "reliability.png", "stages.json")
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def _distill(out, capsys, *extra):

@@ -17,14 +17,6 @@ PRESETS = Path(__file__).resolve().parents[2] / "zoo_configs" / "train"
 TINY = "buffer_size: 5000\nlearning_starts: 100\ntarget_update_interval: 200\ntrain_freq: 20\n"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 @pytest.fixture
 def preset(tmp_path):
     path = tmp_path / "tiny.yml"

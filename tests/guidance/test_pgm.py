@@ -19,7 +19,6 @@ from sb3_guider.guidance import (
     validate_pgm,
 )
 
-th.set_num_threads(1)
 SMALL = PGMConfig(d_model=32, n_heads=2, d_ff=64)
 
 

@@ -1,10 +1,7 @@
 import numpy as np
-import torch as th
 
 from guider_envs import TERRESTRIAL_PHYSICS, BatchedWorld, Scenario, ScenarioConfig
 from sb3_guider.guidance import FINE_TO_COARSE, Label, PlannerTeacher, Snapshot, Teacher, drive_fleet
-
-th.set_num_threads(1)
 
 
 def _obs(goal, velocity=(1.5, 0.0), obstacles=(), robots=()):

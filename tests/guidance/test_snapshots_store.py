@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-import torch as th
 
 from guider_envs import ScenarioConfig, Situation
 from sb3_guider.guidance import (
@@ -13,8 +12,6 @@ from sb3_guider.guidance import (
     load_snapshots,
     save_snapshots,
 )
-
-th.set_num_threads(1)
 
 
 def test_collect_deduplicated_and_sized():

@@ -14,14 +14,6 @@ from sb3_guider.ieqn import IEQN, MultiRobotPolicy
 TINY = dict(net_arch=[16], torso_arch=[16], mapper_arch=[8])
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 class OneStateEnv(gym.Env):
     """One state, one action, every episode lasts one step; the replay buffer is filled directly."""
 

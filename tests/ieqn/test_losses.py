@@ -5,14 +5,6 @@ import torch as th
 from sb3_guider.ieqn import expectile_loss, pinball_loss
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 def sample_expectile(samples: np.ndarray, tau: float) -> float:
     """Bisection on the first-order condition τ Σ (z − e)⁺ = (1 − τ) Σ (e − z)⁺ (decreasing in e)."""
     low, high = float(samples.min()), float(samples.max())

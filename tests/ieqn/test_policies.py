@@ -9,14 +9,6 @@ from sb3_guider.iqn.policies import midpoint_fractions
 TINY = dict(net_arch=[16], torso_arch=[16], mapper_arch=[8])
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 def perturbed_model(**kwargs) -> IEQN:
     """A CartPole IEQN whose mapper is not the identity (random last layer)."""
     th.manual_seed(0)

@@ -14,14 +14,6 @@ from tests.iqn.test_policies import StubQuantiles
 TINY = dict(net_arch=[16], torso_arch=[16])
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 def multi_robot_venv(n_slots=3, seed=0, **kwargs):
     scenario = ScenarioConfig(n_robots=3, n_obstacles=2, n_vortices=1)
     return MultiRobotVecEnv(scenario=scenario, n_slots=n_slots, seed=seed, **kwargs)
