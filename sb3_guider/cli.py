@@ -23,9 +23,11 @@ from guider_envs import BatchedWorld, ScenarioConfig, ScenarioError, resolve_wor
 from guider_envs.rendering import rollout_frames, save_episode
 from guider_envs.scripted import steer_to_goal
 from sb3_guider.baselines import IAPFController, RVOController
+from sb3_guider.commands.collect import add_collect_parser
 from sb3_guider.commands.distill import add_distill_parser
 from sb3_guider.commands.import_reference import add_import_reference_parser
 from sb3_guider.commands.reproduce import add_reproduce_parser
+from sb3_guider.commands.restore import add_restore_parser
 from sb3_guider.commands.train import add_train_parser
 from sb3_guider.commands.tune import add_tune_parser
 from sb3_guider.evolution.cli import add_evolve_parser
@@ -207,6 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_tune_parser(sub)
     add_reproduce_parser(sub)
     add_import_reference_parser(sub)
+    add_collect_parser(sub)
+    add_restore_parser(sub)
     for command in sub.choices.values():  # one look for every sub-command's --help, wherever it is defined
         command.formatter_class = HelpFormatter
     return parser

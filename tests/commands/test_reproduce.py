@@ -9,6 +9,7 @@ import yaml
 
 from sb3_guider.cli import main
 from sb3_guider.commands.reproduce import load_reproduce_preset, plan
+from sb3_guider.experiments.records import collect_run, restore_run
 
 TINY_TRAIN = "buffer_size: 5000\nlearning_starts: 100\ntarget_update_interval: 200\ntrain_freq: 20\n"
 # one condition of the quick protocol's seeds, short episodes
@@ -106,14 +107,17 @@ def test_reproduce_runs_every_stage_then_skips_and_reruns_only_what_changed(tmp_
     log = json.loads((out / "stages.json").read_text())
     assert all("finished" in entry for entry in log.values())
 
-    # what gets committed (reports/collect_run.py) brings the run back on another machine (reports/restore_run.py):
+    # what gets committed (guider collect) brings the run back on another machine (guider restore):
     # every unit is done there, the evaluation's finished units included
     committed, elsewhere = tmp_path / "committed", tmp_path / "elsewhere"
-    _report_script("collect_run").collect(out, committed, models=True)
+    assert main(["collect", str(out), str(committed), "--models"]) == 0
+    assert " files, " in capsys.readouterr().out
     assert not list(committed.rglob("results.jsonl"))
     assert list((committed / "maritime" / "eval" / "results.jsonl.parts").glob("*.jsonl.gz"))
     assert not list(committed.rglob("checkpoints"))
-    _report_script("restore_run").restore(committed, elsewhere)
+    assert list(committed.rglob("final_model.zip"))
+    assert main(["restore", str(committed), str(elsewhere)]) == 0
+    assert "files written into" in capsys.readouterr().out
     restored = (elsewhere / "maritime" / "eval" / "results.jsonl").read_text()
     assert restored == (out / "maritime" / "eval" / "results.jsonl").read_text()
     code, stdout, _ = _reproduce(changed, elsewhere, capsys)
@@ -247,7 +251,7 @@ def test_restoring_a_committed_run_never_overwrites_other_contents(tmp_path):
     (committed / "maritime" / "train" / "iqn_s0" / "curve.csv").write_text("step,success\n1,0.5\n")
     (committed / "stages.json").write_text("{}")
     (committed / "README.md").write_text("notes about the run, not part of it")
-    restore = _report_script("restore_run").restore
+    restore = restore_run
     assert restore(committed, run) == 2 and not (run / "README.md").exists()
     assert restore(committed, run) == 0  # the same contents are already there
 
@@ -260,27 +264,79 @@ def test_restoring_a_committed_run_never_overwrites_other_contents(tmp_path):
     assert not (run / "maritime" / "train" / "iqn_s1").exists()  # nothing copied when anything conflicts
 
 
-def test_the_evaluations_finished_units_travel_as_parts_that_keep_their_bytes_as_the_file_grows(tmp_path, monkeypatch):
-    collect_run, restore_run = _report_script("collect_run"), _report_script("restore_run")
-    monkeypatch.setattr(collect_run, "PART_LINES", 2)
+def test_the_evaluations_finished_units_travel_as_parts_that_keep_their_bytes_as_the_file_grows(tmp_path):
     run, committed = tmp_path / "run", tmp_path / "committed"
     results = run / "maritime" / "eval" / "results.jsonl"
     results.parent.mkdir(parents=True)
     results.write_text("".join(f'{{"key": "{n}"}}\n' for n in range(5)))
     parts = committed / "maritime" / "eval" / "results.jsonl.parts"
-    assert collect_run.collect(run, committed) == 3 and len(list(parts.iterdir())) == 3
+    assert collect_run(run, committed, part_lines=2) == 3 and len(list(parts.iterdir())) == 3
     before = {part.name: part.read_bytes() for part in parts.iterdir()}
 
     with results.open("a") as handle:  # the evaluation played more units
         handle.write('{"key": "5"}\n{"key": "6"}\n')
-    collect_run.collect(run, committed)
+    collect_run(run, committed, part_lines=2)
     after = {part.name: part.read_bytes() for part in parts.iterdir()}
     assert sorted(after) == ["0000.jsonl.gz", "0001.jsonl.gz", "0002.jsonl.gz", "0003.jsonl.gz"]
     assert after["0000.jsonl.gz"] == before["0000.jsonl.gz"] and after["0001.jsonl.gz"] == before["0001.jsonl.gz"]
 
     elsewhere = tmp_path / "elsewhere"
-    assert restore_run.restore(committed, elsewhere) == 1
+    assert restore_run(committed, elsewhere) == 1
     assert (elsewhere / "maritime" / "eval" / "results.jsonl").read_text() == results.read_text()
+
+
+def _one_line_error(capsys, command):
+    err = capsys.readouterr().err
+    assert err.startswith(f"guider {command}: error:") and len(err.strip().splitlines()) == 1, err
+    return err
+
+
+def test_guider_collect_and_restore_refuse_bad_folders_in_one_line(tmp_path, capsys):
+    run, report = tmp_path / "run", tmp_path / "report"
+    (run / "maritime" / "eval").mkdir(parents=True)
+    (run / "maritime" / "eval" / "results.jsonl").write_text('{"key": "0"}\n')
+    (run / "stages.json").write_text("{}")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "file").write_text("")
+
+    assert main(["collect", str(tmp_path / "none"), str(report)]) == 2
+    assert "no such folder" in _one_line_error(capsys, "collect")
+    assert main(["collect", str(tmp_path / "file"), str(report)]) == 2
+    assert "not a folder" in _one_line_error(capsys, "collect")
+    assert main(["collect", str(run), str(run / "report")]) == 2
+    assert "overlap" in _one_line_error(capsys, "collect")
+    assert main(["collect", str(tmp_path / "empty"), str(report)]) == 2
+    assert "nothing to collect" in _one_line_error(capsys, "collect")
+    assert main(["collect", str(run), str(report)]) == 0
+    assert capsys.readouterr().out.startswith("2 files, ")
+    assert main(["collect", str(report), str(tmp_path / "other")]) == 2  # the arguments swapped
+    assert "a report folder, not a run folder" in _one_line_error(capsys, "collect")
+
+    assert main(["restore", str(tmp_path / "none"), str(tmp_path / "new")]) == 2
+    assert "no such folder" in _one_line_error(capsys, "restore")
+    assert main(["restore", str(tmp_path / "empty"), str(tmp_path / "new")]) == 2
+    assert "not a report folder" in _one_line_error(capsys, "restore")
+    assert main(["restore", str(run), str(tmp_path / "new")]) == 2  # the arguments swapped
+    assert "a run folder, not a report folder" in _one_line_error(capsys, "restore")
+    assert main(["restore", str(report), str(tmp_path / "file")]) == 2
+    assert "not a folder" in _one_line_error(capsys, "restore")
+    assert not (tmp_path / "new").exists()
+    assert main(["restore", str(report), str(tmp_path / "new")]) == 0
+    assert capsys.readouterr().out == f"2 files written into {tmp_path / 'new'}\n"
+    (tmp_path / "new" / "stages.json").write_text('{"went": "on"}')
+    assert main(["restore", str(report), str(tmp_path / "new")]) == 2
+    err = _one_line_error(capsys, "restore")
+    assert "differ from" in err and "stages.json" in err and "nothing copied" in err
+
+
+def test_guider_collect_and_restore_document_their_arguments(capsys):
+    texts = {}
+    for command in ("collect", "restore"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        texts[command] = capsys.readouterr().out
+    assert all(word in texts["collect"] for word in ("RUN", "REPORT_DIR", "--models", "(default: False)"))
+    assert "usage: guider restore [-h] REPORT_DIR RUN" in texts["restore"]
 
 
 def test_readme_table3_puts_the_paper_beside_the_run_and_gives_tsr_per_seed(tmp_path):
