@@ -270,7 +270,7 @@ def run_distill(args: argparse.Namespace) -> dict[str, Any]:
 
     def label() -> dict[str, Any]:
         from sb3_guider.guidance import LabelStore, label_snapshots, load_snapshots
-        from sb3_guider.guidance.llm import LLMEndpointError
+        from sb3_guider.common.llm import LLMEndpointError
 
         snapshots = load_snapshots(snap_path)
         keys = {s.key for s in snapshots}

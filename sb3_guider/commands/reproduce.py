@@ -409,8 +409,8 @@ def _comparison_action(
     """The evolved function against Ada's rule and constant α, written to ``comparison.json`` / ``.md``."""
 
     def compare() -> dict[str, Any]:
-        from sb3_guider.evolution.compare import compare_risk_functions, comparison_markdown
-        from sb3_guider.evolution.fitness import DeploymentFitness
+        from sb3_guider.evaluation.compare import compare_risk_functions, comparison_markdown
+        from sb3_guider.evaluation.fitness import DeploymentFitness
 
         fitness = DeploymentFitness(
             str(checkpoint),

@@ -57,6 +57,7 @@ import optuna
 from optuna.distributions import BaseDistribution
 from optuna.trial import FrozenTrial, TrialState
 
+from guider_envs import WORLD_PHYSICS
 from sb3_guider.commands.train import (
     RESERVED_KEYS,
     RUN_DEFAULTS,
@@ -735,20 +736,21 @@ def make_pruner(options: dict[str, Any]) -> optuna.pruners.BasePruner:
 # ---------------------------------------------------------------------- scoring
 
 
-def score_episodes(episodes: Sequence[EpisodeRecord], max_steps: int) -> dict[str, float]:
+def score_episodes(episodes: Sequence[EpisodeRecord], max_steps: int, decision_period: float) -> dict[str, float]:
     """
     Eq. 5 and its terms over a pool of episodes.
 
     :param episodes: The pool.
     :param max_steps: The step cap: when no robot arrives, ACT is taken as the cap's duration (the worst case), as
         the evolution's deployment fitness does, so a trial is not rewarded for it.
+    :param decision_period: Seconds per decision of the world (:attr:`~guider_envs.PhysicsConfig.decision_period`).
     :return: ``fitness``, ``tsr``, ``isr``, ``cr``, ``act`` and ``episodes``.
     """
     from sb3_guider.evaluation import condition_metrics
-    from sb3_guider.evolution.fitness import DECISION_SECONDS, paper_fitness
+    from sb3_guider.evaluation.metrics import paper_fitness
 
     metrics = condition_metrics(episodes)
-    act = metrics["act"] if math.isfinite(metrics["act"]) else max_steps * DECISION_SECONDS
+    act = metrics["act"] if math.isfinite(metrics["act"]) else max_steps * decision_period
     return {
         "fitness": paper_fitness(metrics["tsr"], metrics["cr"], act),
         "tsr": metrics["tsr"],
@@ -841,7 +843,7 @@ def objective(trial: optuna.Trial, ctx: TuneContext) -> float:
     scores: dict[str, float] = {}
     for step, unit in enumerate(work_units([spec], preset.protocol(), chunk_size=preset.trials_per_chunk)):
         episodes += run_unit(unit)
-        scores = score_episodes(episodes, preset.scenario["max_steps"])
+        scores = score_episodes(episodes, preset.scenario["max_steps"], WORLD_PHYSICS[preset.env].decision_period)
         trial.report(scores[preset.objective], step)
         print(f"[tune] trial {trial.number} chunk {step + 1}/{preset.chunks}: {_format_scores(scores)}", flush=True)
         if trial.should_prune():
@@ -1152,7 +1154,9 @@ def recheck(study: optuna.Study, ctx: TuneContext, workers: int = 1, fingerprint
             specs.append(MethodSpec("iqn", {"checkpoint": str(path), "device": ctx.device}, label=f"trial {entry['trial']}"))
         results = evaluate(specs, preset.protocol(heldout=True), workers=workers, progress=False)
         for entry, spec in zip(entries, specs, strict=True):
-            entry["heldout"] = score_episodes(results.episodes_of(spec), preset.scenario["max_steps"])
+            entry["heldout"] = score_episodes(
+                results.episodes_of(spec), preset.scenario["max_steps"], WORLD_PHYSICS[preset.env].decision_period
+            )
         entries.sort(
             key=lambda e: (-e["heldout"][preset.objective] if maximize else e["heldout"][preset.objective], e["trial"])
         )

@@ -7,7 +7,9 @@ work from a checkout, and :func:`shipped` finds the same files in any install (`
 from __future__ import annotations
 
 import importlib.resources
+from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 #: The shipped folders, by what they hold.
 KINDS = ("eval", "evolution", "guidance", "reproduce", "train", "tune", "zoo")
@@ -55,3 +57,42 @@ def resolve_config(value: str, kind: str, option: str) -> Path:
     if path.suffix:
         raise ValueError(f"{option} {value} not found (or give a shipped name: {names})")
     raise ValueError(f"{option}: no shipped {kind} file named {value!r} (shipped: {names}; or give a YAML path)")
+
+
+def read_yaml_mapping(path: Path, where: str) -> dict[str, Any]:
+    """
+    The mapping at the top of a YAML file (an empty file is an empty mapping).
+
+    :param path: The file.
+    :param where: What names it in an error (``--config PATH``).
+    :raises ValueError: not valid YAML, or not a mapping.
+    """
+    import yaml
+
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ValueError(f"{where}: not valid YAML: {error}") from error
+    return check_keys(where, {} if data is None else data, None)
+
+
+def check_keys(where: str, mapping: Any, allowed: Iterable[str] | None, section: str | None = None) -> dict[str, Any]:
+    """
+    Refuse what is not a mapping, and keys outside ``allowed``, in the one error style of every config file.
+
+    :param where: What names the file (``--preset PATH``).
+    :param mapping: The value read.
+    :param allowed: The keys it may hold (``None``: any).
+    :param section: The section the mapping is (named in the message), if any.
+    :return: The mapping.
+    :raises ValueError: ``"{where}: unknown key(s) [...] in 'section'; allowed: [...]"`` or ``"expected a mapping"``.
+    """
+    inside = f" in {section!r}" if section is not None else ""
+    if not isinstance(mapping, Mapping):
+        raise ValueError(f"{where}: expected a mapping{inside}, got {type(mapping).__name__}")
+    if allowed is not None:
+        allowed = set(allowed)
+        unknown = sorted(set(map(str, mapping)) - allowed)
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown}{inside}; allowed: {sorted(allowed)}")
+    return dict(mapping)

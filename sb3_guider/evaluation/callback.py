@@ -53,7 +53,7 @@ from guider_envs.world import N_ACTIONS
 from sb3_guider.common.callbacks import format_csv_value, read_csv_rows, restart_csv
 from sb3_guider.common.vec_env import MultiRobotVecEnv
 from sb3_guider.evaluation.methods import MethodSpec, RiskAdaptedModel
-from sb3_guider.evaluation.metrics import EpisodeRecord, condition_metrics
+from sb3_guider.evaluation.metrics import EpisodeRecord, condition_metrics, paper_fitness
 from sb3_guider.evaluation.runner import episode_record, run_episode
 from sb3_guider.evaluation.seeds import CONDITION_BLOCK, VALIDATION_BLOCK, condition_seeds
 
@@ -282,7 +282,6 @@ class GuiderEvalCallback(BaseCallback):
             records are kept in :attr:`last_records` and the first episode's frame in :attr:`last_frame`.
         """
         from guider_envs.rendering import render_world
-        from sb3_guider.evolution.fitness import DECISION_SECONDS, paper_fitness  # evolution imports this package
 
         if self._physics is None:
             raise RuntimeError("call init_callback(model) first (learn() does it)")
@@ -303,8 +302,8 @@ class GuiderEvalCallback(BaseCallback):
         metrics = condition_metrics(records)
         metrics["mean_return"] = float(np.mean([r.mean_return for r in records]))
         # Eq. 5 needs an ACT when no robot arrived: the cap's duration, the worst case (as the evolution's fitness)
-        act = metrics["act"] if math.isfinite(metrics["act"]) else self.max_steps * DECISION_SECONDS
-        metrics["fitness"] = float(paper_fitness(metrics["tsr"], metrics["cr"], act))
+        cap_seconds = self.max_steps * self._physics.decision_period
+        metrics["fitness"] = float(paper_fitness(metrics["tsr"], metrics["cr"], metrics["act"], cap_seconds))
         self.last_records, self.last_frame, self.last_metrics = records, frame, metrics
         return metrics
 

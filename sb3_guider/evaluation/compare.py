@@ -1,7 +1,7 @@
 """The evolved risk function against the hand-made rules, on the same fitness scenarios (GUIDER Table 2 style).
 
 :func:`compare_risk_functions` scores the evolved program, Ada-IQN's distance rule and constant CVaR levels with the
-same :class:`~sb3_guider.evolution.fitness.DeploymentFitness` (one checkpoint, identical scenarios), and reports the
+same :class:`~sb3_guider.evaluation.fitness.DeploymentFitness` (one checkpoint, identical scenarios), and reports the
 evolved function's α in hand-made "predicted collision", "high-risk" and "nominal" situations and its per-call time.
 """
 
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from guider_envs.observation import ObstacleView, RobotView, Situation
-from sb3_guider.evolution.fitness import DeploymentFitness
+from sb3_guider.evaluation.fitness import DeploymentFitness
 from sb3_guider.evolution.risk import FunctionRisk, load_validated
 
 #: Ada-IQN's rule (Lin et al.): CVaR level proportional to the clearance below 10 m.

@@ -1,4 +1,4 @@
-"""Fitness functions: the paper's deployment fitness (Eq. 5) and a fast toy fitness for tests.
+"""The deployment fitness of the paper's risk-function evolution (Eq. 5, :func:`~sb3_guider.evaluation.metrics.paper_fitness`).
 
 Eq. 5: ``F = 1.0 TSR - 2.0 CR - 0.5 ACT / 60``, measured by deploying one fixed Phase-1 IQN checkpoint with the
 candidate as its risk adapter on the held-out highest-density scenario (12 robots, 4 obstacles, 6 vortices in the
@@ -14,48 +14,13 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from guider_envs import ScenarioError, generate_scenario, resolve_world
-from sb3_guider.evaluation import Condition, MethodSpec, Protocol, evaluate, register_method
-from sb3_guider.evaluation.methods import RiskAdaptedModel
+from guider_envs import WORLD_PHYSICS, ScenarioError, generate_scenario, resolve_world
+from sb3_guider.evaluation.methods import MethodSpec
+from sb3_guider.evaluation.metrics import paper_fitness
+from sb3_guider.evaluation.protocol import Condition, Protocol
+from sb3_guider.evaluation.runner import evaluate
 from sb3_guider.evaluation.seeds import EVOLUTION_SEEDS
 from sb3_guider.evolution.ga import FitnessResult, program_hash
-from sb3_guider.evolution.restricted import compile_program, random_situations
-from sb3_guider.evolution.risk import FunctionRisk, load_validated
-from sb3_guider.iqn import IQN
-
-#: Seconds per decision of the worlds (10 x 0.05 s).
-DECISION_SECONDS = 0.5
-
-
-def make_evolved_iqn(checkpoint: str, source: str, device: str = "cpu") -> RiskAdaptedModel:
-    """
-    Factory ``iqn-evolved``: the IQN checkpoint acting on CVaR with an evolved program as its risk adapter.
-
-    The program goes through :func:`~sb3_guider.evolution.risk.load_validated` (the deployment path).
-
-    :param checkpoint: Path of the Phase-1 IQN checkpoint.
-    :param source: The program text.
-    :param device: Torch device.
-    """
-    return RiskAdaptedModel(IQN.load(checkpoint, device=device), load_validated(source))
-
-
-register_method("iqn-evolved", make_evolved_iqn)
-
-
-def paper_fitness(
-    tsr: float, cr: float, act: float, weights: tuple[float, float, float] = (1.0, 2.0, 0.5), t_norm: float = 60.0
-) -> float:
-    """
-    Eq. 5 of the paper.
-
-    :param tsr: Team success rate in [0, 1].
-    :param cr: Collision rate in [0, 1].
-    :param act: Average completion time (s) of the robots that arrived.
-    :param weights: ``(lambda_1, lambda_2, lambda_3)``.
-    :param t_norm: Time normalisation (s).
-    """
-    return weights[0] * tsr - weights[1] * cr - weights[2] * act / t_norm
 
 
 def fitness_protocol(
@@ -124,6 +89,7 @@ class DeploymentFitness:
         self.workers = workers
         self.device = device
         self.max_steps = max_steps
+        self.cap_seconds = max_steps * WORLD_PHYSICS[world].decision_period  # the ACT of a pool without arrivals
 
     def describe(self) -> dict[str, Any]:
         """Settings that a resumed run must share."""
@@ -149,43 +115,8 @@ class DeploymentFitness:
         for label in labels:
             summary = results.summary(label)
             tsr, cr, act = summary["tsr"].mean, summary["cr"].mean, summary["act"].mean
-            if not math.isfinite(act):
-                act = self.max_steps * DECISION_SECONDS
+            fitness = paper_fitness(tsr, cr, act, cap_seconds=self.cap_seconds)
+            act = act if math.isfinite(act) else self.cap_seconds
             metrics = {"tsr": tsr, "cr": cr, "act": act, "isr": summary["isr"].mean, "time_ms": summary["time_ms"].mean}
-            scored.append(FitnessResult(paper_fitness(tsr, cr, act), metrics))
+            scored.append(FitnessResult(fitness, metrics))
         return scored
-
-
-class ToyFitness:
-    """
-    A fast, deterministic fitness for tests: closeness of a program's outputs to a target schedule.
-
-    ``F = -mean |f(s) - target(s)|`` over fixed situations, with ``target = clip(min_clearance / scale, 0, 1)``.
-    Programs run through the restricted compiler in-process (they have passed validation).
-
-    :param scale: Clearance (m) at which the target reaches 1.
-    :param n_situations: Fixed situations scored on.
-    :param seed: Seed of the situations.
-    """
-
-    def __init__(self, scale: float = 4.0, n_situations: int = 60, seed: int = 7) -> None:
-        self.scale = scale
-        self.situations = random_situations(n_situations, seed)
-        self.calls: list[int] = []  # batch sizes, so tests can see what was (re-)evaluated
-
-    def describe(self) -> dict[str, Any]:
-        """Settings that a resumed run must share."""
-        return {"fitness": {"kind": "toy", "scale": self.scale, "n": len(self.situations)}}
-
-    def __call__(self, sources: Sequence[str]) -> list[FitnessResult]:
-        """Scores of a batch of programs."""
-        self.calls.append(len(sources))
-        results = []
-        for source in sources:
-            function = FunctionRisk(compile_program(source), min_alpha=1e-9).fn
-            errors = []
-            for s in self.situations:
-                target = min(1.0, max(0.0, s.min_clearance / self.scale))
-                errors.append(abs(float(function(s)) - target))
-            results.append(FitnessResult(-sum(errors) / len(errors), {"mae": sum(errors) / len(errors)}))
-        return results

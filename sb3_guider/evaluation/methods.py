@@ -28,6 +28,7 @@ from sb3_guider.baselines import IAPFController, RVOController
 from sb3_guider.common.risk import ConstantRisk, RiskAdapter
 from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk
 from sb3_guider.common.stages import file_digest
+from sb3_guider.evolution.risk import load_validated
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
 
@@ -299,9 +300,19 @@ def make_guider(
     :param veto: The PGM (``pgm.pt`` with a safety head) whose collision veto acts at deployment, or ``None``.
     :param veto_threshold: Collision probability above which an action is vetoed.
     """
-    from sb3_guider.evolution import load_validated  # evolution imports the evaluation package
-
     return RiskAdaptedModel(_load_iqn(checkpoint, device), load_validated(Path(program)), make_veto(veto, veto_threshold))
+
+
+def make_evolved_iqn(checkpoint: str, source: str, device: str = "cpu") -> RiskAdaptedModel:
+    """
+    Factory of a Phase-1 IQN checkpoint acting with an evolved program given as text (the deployment fitness of the
+    risk-function search scores its candidates this way); the program passes the sandbox first.
+
+    :param checkpoint: Path of the Phase-1 IQN checkpoint.
+    :param source: The program text.
+    :param device: Torch device.
+    """
+    return RiskAdaptedModel(_load_iqn(checkpoint, device), load_validated(source))
 
 
 def make_planner(world: str = "maritime") -> Any:
@@ -344,6 +355,7 @@ register_method("ada-iqn", make_ada_iqn)
 register_method("art-iqn", make_art_iqn)
 register_method("ieqn", make_ieqn)
 register_method("guider", make_guider)
+register_method("iqn-evolved", make_evolved_iqn)
 # The ablations of the paper's Fig. 8 are the same adapters on a PGM-IQN checkpoint.
 register_method("guider-wo-ra", make_iqn)
 register_method("guider-ada", make_ada_iqn)

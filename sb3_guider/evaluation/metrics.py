@@ -161,3 +161,28 @@ def summarise(values: Iterable[float]) -> Summary:
         return Summary(math.nan, math.nan, 0)
     sd = float(finite.std(ddof=1)) if finite.size > 1 else 0.0
     return Summary(float(finite.mean()), sd, int(finite.size))
+
+
+def paper_fitness(
+    tsr: float,
+    cr: float,
+    act: float,
+    cap_seconds: float | None = None,
+    weights: tuple[float, float, float] = (1.0, 2.0, 0.5),
+    t_norm: float = 60.0,
+) -> float:
+    """
+    Eq. 5 of the paper, ``F = lambda_1 TSR - lambda_2 CR - lambda_3 ACT / t_norm``: the deployment fitness of the
+    risk-function search, of the Optuna studies and of the training-time evaluation.
+
+    :param tsr: Team success rate in [0, 1].
+    :param cr: Collision rate in [0, 1].
+    :param act: Average completion time (s) of the robots that arrived; NaN when none did.
+    :param cap_seconds: The ACT used when ``act`` is NaN (no robot arrived): the step cap's duration, the worst case,
+        so that a pool without arrivals is not rewarded for it. ``None``: a NaN ACT gives a NaN fitness.
+    :param weights: ``(lambda_1, lambda_2, lambda_3)``.
+    :param t_norm: Time normalisation (s).
+    """
+    if cap_seconds is not None and not math.isfinite(act):
+        act = cap_seconds
+    return weights[0] * tsr - weights[1] * cr - weights[2] * act / t_norm

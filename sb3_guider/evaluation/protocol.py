@@ -33,8 +33,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from guider_envs import (
     PhysicsConfig,
     RewardConfig,
@@ -44,7 +42,7 @@ from guider_envs import (
     resolve_world,
     reward_preset,
 )
-from sb3_guider.common.resources import resolve_config
+from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config
 from sb3_guider.evaluation.seeds import reserved_overlap
 
 _TOP_KEYS = {"name", "world", "rewards", "description", "defaults", "conditions"}
@@ -168,15 +166,6 @@ def _fail(where: str, message: str) -> ValueError:
     return ValueError(f"{where}: {message}")
 
 
-def _check_keys(where: str, mapping: Any, allowed: set[str]) -> Mapping[str, Any]:
-    if not isinstance(mapping, Mapping):
-        raise _fail(where, f"expected a mapping, got {type(mapping).__name__}")
-    unknown = sorted(set(map(str, mapping)) - allowed)
-    if unknown:
-        raise _fail(where, f"unknown key(s) {unknown}; allowed keys are {sorted(allowed)}")
-    return mapping
-
-
 def _integer(where: str, key: str, value: Any, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise _fail(where, f"{key} must be an integer, got {value!r}")
@@ -229,7 +218,7 @@ def protocol_from_dict(data: Any, source: str = "<protocol>") -> Protocol:
     :param source: Name used in error messages (the file path).
     :raises ValueError: anything invalid, naming ``source`` and the condition.
     """
-    data = _check_keys(source, data, _TOP_KEYS)
+    data = check_keys(source, data, _TOP_KEYS)
     world = data.get("world")
     if world not in ("maritime", "terrestrial"):
         raise _fail(source, f"world must be 'maritime' or 'terrestrial', got {world!r}")
@@ -238,7 +227,7 @@ def protocol_from_dict(data: Any, source: str = "<protocol>") -> Protocol:
         reward_preset(str(rewards))
     except ValueError as error:
         raise _fail(source, f"rewards: {error}") from error
-    defaults = _check_keys(f"{source}: defaults", data.get("defaults") or {}, _REQUIRED_CONDITION_KEYS)
+    defaults = check_keys(f"{source}: defaults", data.get("defaults") or {}, _REQUIRED_CONDITION_KEYS)
     raw_conditions = data.get("conditions")
     if not isinstance(raw_conditions, list) or not raw_conditions:
         raise _fail(source, "conditions must be a non-empty list")
@@ -246,7 +235,7 @@ def protocol_from_dict(data: Any, source: str = "<protocol>") -> Protocol:
     for i, raw in enumerate(raw_conditions):
         label = raw.get("name", f"robots={raw.get('robots')}") if isinstance(raw, Mapping) else str(i)
         where = f"{source}: condition {i} ({label!r})"
-        conditions.append(_condition(where, _check_keys(where, raw, _CONDITION_KEYS), defaults))
+        conditions.append(_condition(where, check_keys(where, raw, _CONDITION_KEYS), defaults))
     names = [c.name for c in conditions]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
@@ -274,9 +263,5 @@ def load_protocol(path: str | os.PathLike[str], trials: int | None = None) -> Pr
     :raises ValueError: the file is invalid (the message names the file, the condition and the key).
     """
     path = resolve_config(os.fspath(path), "eval", "protocol file")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise ValueError(f"{path}: not valid YAML: {error}") from error
-    protocol = protocol_from_dict(data, source=str(path))
+    protocol = protocol_from_dict(read_yaml_mapping(path, str(path)), source=str(path))
     return protocol if trials is None else protocol.with_trials(trials)

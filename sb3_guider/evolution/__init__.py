@@ -1,14 +1,11 @@
-"""GUIDER's risk-adaptive evolution: a sandboxed program representation, the GA and its operators.
+"""GUIDER's risk-adaptive evolution: a sandboxed program representation, the GA and its operators (no RL here).
 
 - :func:`validate_program` is the gate of every generated program (our AST rules, RestrictedPython, unit tests in a
-  resource-limited child interpreter); :func:`load_validated` deploys a program safely as a ``FunctionRisk``.
+  resource-limited child interpreter); :func:`load_validated` deploys a program safely as a :class:`FunctionRisk`.
 - :func:`run_evolution` runs the paper's GA (checkpointed, resumable) with an :class:`Operator`
-  (:class:`ProgramOperator` by default, :class:`LLMOperator`) and a fitness (``DeploymentFitness`` for Eq. 5 by
-  deployment, in :mod:`sb3_guider.evolution.fitness`; ``ToyFitness`` for tests).
-- :mod:`sb3_guider.evolution.search` (issue 25): the low-noise search: the test's mix of conditions with common
-  random numbers on several checkpoints, constants tuned by Optuna per candidate, behaviour-identical programs
-  scored once, the finalists re-scored on held-out scenarios, the paired proof with bootstrap intervals
-  (``python -m sb3_guider.evolution.search {search,prove}``).
+  (:class:`ProgramOperator` by default, :class:`LLMOperator`) and a fitness: the deployment fitness of Eq. 5 is
+  :class:`sb3_guider.evaluation.fitness.DeploymentFitness`; :class:`~sb3_guider.evolution.toy_fitness.ToyFitness`
+  serves the tests. The low-noise search built on the GA is :mod:`sb3_guider.experiments.risk_search`.
 """
 
 from sb3_guider.evolution.ga import (

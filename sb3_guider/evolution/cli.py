@@ -61,8 +61,9 @@ def evolve_main(args: argparse.Namespace) -> int:
     :param args: Parsed ``guider evolve`` arguments.
     :return: Exit status.
     """
+    from sb3_guider.common.llm import LLMEndpointError
     from sb3_guider.common.stages import check_model_file
-    from sb3_guider.evolution.fitness import DeploymentFitness
+    from sb3_guider.evaluation.fitness import DeploymentFitness
     from sb3_guider.evolution.ga import EvolutionConfig, run_evolution
     from sb3_guider.evolution.llm import PROMPT_ROOT, LLMOperator
     from sb3_guider.evolution.operators import DEFAULT_SEED_DIR, Operator, ProgramOperator
@@ -105,7 +106,10 @@ def evolve_main(args: argparse.Namespace) -> int:
         best = generation.best
         print(f"generation {generation.index}: best {best.fitness:.4f} ({best.id}), discarded {len(generation.discarded)}")
 
-    result = run_evolution(config, operator, fitness, out=out, description=fitness.describe(), progress=progress)
+    try:
+        result = run_evolution(config, operator, fitness, out=out, description=fitness.describe(), progress=progress)
+    except LLMEndpointError as error:  # nothing listens at --llm-base-url: the finished generations stay in --out
+        raise ValueError(f"the evolution stopped: {error}; rerunning the command resumes it") from error
     report = write_report(result, out)
     print(json.dumps({"out": out, "best": report["best"], "discarded_share": report["discarded_share"]}, indent=2))
     return 0

@@ -2,9 +2,11 @@
 
 Any OpenAI-compatible server works (``base_url``). Prompts are ``string.Template`` files of a versioned folder
 (``zoo_configs/evolution/prompts/v1``); the version is recorded with every offspring. A reply's program is the
-first fenced code block that defines ``risk_alpha``; a reply without one, or a server that keeps failing after
-``max_retries`` retries with exponential backoff, gives an :class:`~sb3_guider.evolution.operators.OperatorResult`
-with ``source=None`` and the reason: a failure is recorded, never replaced by a guessed program. Broken code is
+first fenced code block that defines ``risk_alpha``; a reply without one, or a request that still fails after the
+client's retries (:class:`~sb3_guider.common.llm.ChatEndpoint`), gives an
+:class:`~sb3_guider.evolution.operators.OperatorResult` with ``source=None`` and the reason: a failure is recorded,
+never replaced by a guessed program. An endpoint where nothing listens stops the run
+(:class:`~sb3_guider.common.llm.LLMEndpointError`). Broken code is
 returned as it is and rejected by the validation gate, so it counts among the discarded programs.
 """
 
@@ -12,13 +14,13 @@ from __future__ import annotations
 
 import json
 import re
-import time
 from pathlib import Path
 from string import Template
 from typing import Any
 
 import numpy as np
 
+from sb3_guider.common.llm import ChatEndpoint
 from sb3_guider.common.resources import shipped
 from sb3_guider.evolution.operators import OperatorResult, Parent, load_seed_library
 from sb3_guider.evolution.restricted import FUNCTION_NAME
@@ -65,9 +67,10 @@ class LLMOperator:
     :param prompt_dir: Folder of the templates (``system.txt``, ``seed.txt``, ``crossover.txt``, ``mutation.txt``).
     :param temperature: Sampling temperature.
     :param timeout: Seconds per request.
-    :param max_retries: Retries after a failed request.
-    :param backoff: First retry delay (s), doubled each retry.
-    :param client: A ready client (tests); otherwise ``openai.OpenAI`` is built.
+    :param max_retries: Retries after a timeout, connection error, 408, 409, 429 or 5xx (the ``openai`` client's, with
+        its exponential backoff).
+    :param backoff: Unused: the ``openai`` client's backoff applies (kept so that existing callers still work).
+    :param client: A ready ``openai.OpenAI``-like client (custom transports); otherwise one is built.
     """
 
     name = "llm"
@@ -91,41 +94,21 @@ class LLMOperator:
         self.model = model
         self.world = world
         self.temperature = temperature
-        self.max_retries = max_retries
-        self.backoff = backoff
-        if client is None:
-            import openai  # optional dependency (extra "llm")
-
-            # Retries are ours (recorded, with our backoff), so the client makes one attempt per call.
-            client = openai.OpenAI(base_url=base_url, api_key=api_key, timeout=timeout, max_retries=0)
-        self.client = client
+        self.endpoint = ChatEndpoint(model, base_url, api_key, timeout, max_retries, client)
 
     def _ask(self, kind: str, prompt: str) -> OperatorResult:
         detail: dict[str, Any] = {"kind": f"llm:{kind}", "prompt_version": self.prompt_version}
-        errors = []
-        for attempt in range(self.max_retries + 1):
-            if attempt:
-                time.sleep(self.backoff * 2 ** (attempt - 1))
-            try:
-                response = self.client.chat.completions.create(
-                    model=self.model,
-                    messages=[
-                        {"role": "system", "content": self.templates["system"].substitute()},
-                        {"role": "user", "content": prompt},
-                    ],
-                    temperature=self.temperature,
-                )
-                reply = response.choices[0].message.content or ""
-            except Exception as error:  # network errors, HTTP errors, malformed responses: all retried
-                errors.append(f"{type(error).__name__}: {str(error)[:200]}")
-                continue
-            detail.update(attempts=attempt + 1, errors=errors)
-            code = extract_code(reply)
-            if code is None:
-                return OperatorResult(None, "the reply holds no risk_alpha code block", {**detail, "reply": reply[:500]})
-            return OperatorResult(code, detail=detail)
-        detail.update(attempts=self.max_retries + 1, errors=errors)
-        return OperatorResult(None, f"the API failed {self.max_retries + 1} times: {errors[-1]}", detail)
+        messages = [
+            {"role": "system", "content": self.templates["system"].substitute()},
+            {"role": "user", "content": prompt},
+        ]
+        reply, error = self.endpoint.complete(messages, temperature=self.temperature)
+        if reply is None:
+            return OperatorResult(None, f"the API failed: {error}", {**detail, "error": error})
+        code = extract_code(reply)
+        if code is None:
+            return OperatorResult(None, "the reply holds no risk_alpha code block", {**detail, "reply": reply[:500]})
+        return OperatorResult(code, detail=detail)
 
     @staticmethod
     def _summary(parent: Parent) -> str:

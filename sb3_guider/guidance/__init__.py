@@ -5,8 +5,9 @@ Offline pipeline: :func:`collect_snapshots` -> :func:`label_snapshots` (a :class
 :func:`mix_q` (Eq. 4), and :meth:`PolicyGuidanceModel.guidance` (the gated prior).
 """
 
+from sb3_guider.common.llm import LLMEndpointError
 from sb3_guider.guidance.callback import PGMGuidance
-from sb3_guider.guidance.llm import LLMConfig, LLMEndpointError, LLMTeacher, PromptTemplate, parse_reply
+from sb3_guider.guidance.llm import LLMConfig, LLMTeacher, PromptTemplate, parse_reply
 from sb3_guider.guidance.mixing import UncertaintyTrigger, linear_lambda, mix_q
 from sb3_guider.guidance.pgm import (
     BRANCH_COARSE,

@@ -10,10 +10,9 @@ Confidence: ``"vote"`` (self-consistency) asks ``n_samples`` independent complet
 requested samples that voted for the winning action (failed samples count against it); ``"stated"`` uses the model's
 stated confidence (averaged over the winning votes when ``n_samples > 1``).
 
-Retries are the ``openai`` client's own (``max_retries``: timeouts, connection errors, 408/409/429/5xx, with its
-exponential backoff and the server's ``Retry-After``). An endpoint where nothing listens is fatal: a connection error
-before the endpoint ever answered raises :class:`LLMEndpointError` (after the client's retries, a few seconds)
-instead of recording every snapshot as a failure; once it has answered, errors are recorded per snapshot.
+Requests go through :class:`~sb3_guider.common.llm.ChatEndpoint` (the ``openai`` client's retries). An endpoint where
+nothing listens is fatal (:class:`~sb3_guider.common.llm.LLMEndpointError`) instead of recording every snapshot as a
+failure; once it has answered, errors are recorded per snapshot.
 """
 
 from __future__ import annotations
@@ -31,6 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from guider_envs import MARITIME_PHYSICS, PhysicsConfig, decode_situation
+from sb3_guider.common.llm import ChatEndpoint
 from sb3_guider.common.resources import shipped
 from sb3_guider.guidance.teacher import Label, LabelFailure, action_name
 
@@ -148,10 +148,6 @@ def parse_reply(text: str | None) -> tuple[int, float, str] | None:
     return int(match.group(1)), confidence, "\n".join(lines[:-1]).strip()
 
 
-class LLMEndpointError(ConnectionError):
-    """The chat-completions endpoint cannot be reached (nothing listens, wrong host): no snapshot can be labelled."""
-
-
 @dataclass(frozen=True)
 class LLMConfig:
     """
@@ -193,6 +189,8 @@ class LLMTeacher:
     :param config: Endpoint and sampling settings.
     :param physics: Physics described in the prompt (radii, period).
     :param client: An ``openai.OpenAI``-like client (tests, custom transports); built from ``config`` if ``None``.
+
+    :raises LLMEndpointError: (from :meth:`label`) nothing answers at the endpoint.
     """
 
     def __init__(self, config: LLMConfig, physics: PhysicsConfig = MARITIME_PHYSICS, client: Any = None) -> None:
@@ -203,17 +201,14 @@ class LLMTeacher:
         self.config = config
         self.physics = physics
         self.prompt = PromptTemplate.from_file(config.prompt_path or DEFAULT_PROMPT)
-        if client is None:
-            import openai
-
-            client = openai.OpenAI(
-                base_url=config.base_url,
-                api_key=os.environ.get(config.api_key_env) or "no-key",  # local servers ignore it
-                timeout=config.timeout,
-                max_retries=config.max_retries,  # the client's own retries and backoff
-            )
-        self.client = client
-        self._answered = False  # whether the endpoint ever answered (then connection errors are per snapshot)
+        self.endpoint = ChatEndpoint(
+            config.model,
+            config.base_url,
+            os.environ.get(config.api_key_env),  # local servers ignore it
+            config.timeout,
+            config.max_retries,
+            client,
+        )
 
     @property
     def identity(self) -> str:
@@ -223,40 +218,13 @@ class LLMTeacher:
 
     def _request(self, messages: list[dict[str, str]]) -> tuple[str | None, str]:
         """
-        One completion (the client retries). Returns ``(content, "")`` or ``(None, error)``.
+        One completion (the endpoint's client retries). Returns ``(content, "")`` or ``(None, error)``.
 
         :raises LLMEndpointError: On a connection error before the endpoint ever answered.
         """
-        import openai
-
-        attempts = f"after {self.config.max_retries + 1} attempts"
-        try:
-            reply = self.client.chat.completions.create(
-                model=self.config.model,
-                messages=messages,
-                temperature=self.config.temperature,
-                max_tokens=self.config.max_tokens,
-                n=1,  # Ollama and llama.cpp ignore n > 1: self-consistency is n separate requests
-            )
-        except openai.APITimeoutError:
-            return None, f"timeout ({attempts})"
-        except openai.APIConnectionError as exc:
-            cause = f": {exc.__cause__}" if exc.__cause__ is not None else ""
-            if not self._answered:
-                url = self.config.base_url or "the openai default endpoint"
-                raise LLMEndpointError(
-                    f"cannot reach the LLM endpoint {url} ({type(exc).__name__}{cause}, {attempts}); "
-                    "is the server running at that address (--llm-base-url)?"
-                ) from exc
-            return None, f"{type(exc).__name__}{cause} ({attempts})"
-        except openai.APIStatusError as exc:
-            self._answered = True  # it is there, it said no
-            retried = f" ({attempts})" if exc.status_code in (408, 409, 429) or exc.status_code >= 500 else ""
-            return None, f"{type(exc).__name__}: {exc.status_code} {exc}{retried}"
-        except openai.APIError as exc:  # anything else the API raises: asking again will not help
-            return None, f"{type(exc).__name__}: {exc}".strip()
-        self._answered = True
-        return reply.choices[0].message.content or "", ""
+        c = self.config
+        # n=1: Ollama and llama.cpp ignore n > 1, so self-consistency is n separate requests
+        return self.endpoint.complete(messages, temperature=c.temperature, max_tokens=c.max_tokens, n=1)
 
     def _combine(self, replies: list[tuple[str | None, str]]) -> Label | LabelFailure:
         parsed = [parse_reply(text) for text, _ in replies]

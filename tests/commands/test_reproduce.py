@@ -22,14 +22,6 @@ conditions:
 """
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 def _preset(tmp_path, **changes):
     (tmp_path / "tiny_train.yml").write_text(TINY_TRAIN)
     (tmp_path / "tiny_eval.yml").write_text(TINY_PROTOCOL)
@@ -366,7 +358,9 @@ def test_readme_table3_puts_the_paper_beside_the_run_and_gives_tsr_per_seed(tmp_
 
 
 def test_a_safety_section_adds_the_privileged_distillation_and_the_veto_rows(tmp_path):
-    preset, _ = load_reproduce_preset(str(_preset(tmp_path, safety={"snapshots": 300, "rounds": 2, "pos_weight": 5, "veto_threshold": 0.4})))
+    preset, _ = load_reproduce_preset(
+        str(_preset(tmp_path, safety={"snapshots": 300, "rounds": 2, "pos_weight": 5, "veto_threshold": 0.4}))
+    )
     units = {unit.key: unit for unit in plan(preset, tmp_path / "run", ["maritime"], [0], None)}
     safety = units["maritime/safety"]
     assert safety.argv[:3] == ["distill", "--teacher", "simulator"]

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import optuna
 import pytest
-import torch as th
 import yaml
 from optuna.trial import TrialState
 
@@ -24,8 +23,8 @@ from sb3_guider.commands.tune import (
     score_episodes,
 )
 from sb3_guider.evaluation import protocol_from_dict
+from sb3_guider.evaluation.metrics import paper_fitness
 from sb3_guider.evaluation.seeds import ALL_SEED_RANGES, TUNING_HELDOUT_SEEDS, TUNING_SEEDS
-from sb3_guider.evolution.fitness import paper_fitness
 from sb3_guider.guidance import PGMConfig, PolicyGuidanceModel
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -60,14 +59,6 @@ TUNE = {
 #: The PGM's own gate thresholds: the defaults trial must take these, not PGMConfig's 0.8.
 PGM_TAUS = {"tau_fine": 0.7, "tau_coarse": 0.6}
 DEFAULTS = {"percentile": 90.0, **PGM_TAUS, "lam_start": 1.0, "lam_end": 0.1, "lam_end_fraction": 1.0}
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 @pytest.fixture(autouse=True)
@@ -280,7 +271,7 @@ def test_score_takes_the_step_cap_as_act_when_no_robot_arrives():
                            success=(False, False), collided=(True, False), timeout=(False, True), times=(1.0, 12.5),
                            energies=(0.0, 0.0), path_lengths=(0.0, 0.0), mean_return=0.0, predict_seconds=0.0,
                            decisions=1)  # fmt: skip
-    scores = score_episodes([record], max_steps=25)
+    scores = score_episodes([record], max_steps=25, decision_period=0.5)
     assert scores["act"] == 12.5 and scores["cr"] == 0.5
     assert scores["fitness"] == pytest.approx(0.0 - 2.0 * 0.5 - 0.5 * 12.5 / 60.0)
 

@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from sb3_guider.evaluation.metrics import paper_fitness
 from sb3_guider.evolution import (
     CachedValidator,
     EvolutionConfig,
@@ -13,8 +14,8 @@ from sb3_guider.evolution import (
     load_validated,
     run_evolution,
 )
-from sb3_guider.evolution.fitness import ToyFitness, paper_fitness
 from sb3_guider.evolution.report import write_report
+from sb3_guider.evolution.toy_fitness import ToyFitness
 
 CONFIG = EvolutionConfig(population=6, generations=4, seed=1)
 

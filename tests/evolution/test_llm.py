@@ -6,7 +6,6 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
-import openai
 import pytest
 
 from sb3_guider.evolution import (
@@ -18,7 +17,7 @@ from sb3_guider.evolution import (
     extract_code,
     run_evolution,
 )
-from sb3_guider.evolution.fitness import ToyFitness
+from sb3_guider.evolution.toy_fitness import ToyFitness
 
 GOOD = "Here you go:\n```python\ndef risk_alpha(s) -> float:\n    return max(0.0, min(1.0, s.min_clearance / {k}))\n```\n"
 BROKEN = "```python\ndef risk_alpha(s) -> float:\n    return max(0.0, min(1.0, s.min_clearance /\n```"
@@ -69,11 +68,9 @@ class Server:
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
         self.thread.start()
 
-    def operator(self, **kwargs):
-        client = openai.OpenAI(
-            base_url=f"http://127.0.0.1:{self.httpd.server_port}/v1", api_key="test", timeout=0.5, max_retries=0
-        )
-        return LLMOperator(model="test-model", client=client, backoff=0.01, **kwargs)
+    def operator(self, max_retries=0, **kwargs):
+        url = f"http://127.0.0.1:{self.httpd.server_port}/v1"
+        return LLMOperator(model="test-model", base_url=url, api_key="test", timeout=0.5, max_retries=max_retries, **kwargs)
 
     def close(self):
         self.httpd.shutdown()
@@ -96,7 +93,7 @@ def test_good_reply(server):
     result = server.operator().mutate(PARENT, RNG, "increase caution near fast head-on obstacles")
     assert result.error is None
     assert "s.min_clearance / 5.0" in result.source
-    assert result.detail["prompt_version"] == "v1" and result.detail["attempts"] == 1
+    assert result.detail["prompt_version"] == "v1" and len(server.requests) == 1
     path, body = server.requests[0]
     assert path == "/v1/chat/completions"
     assert body["model"] == "test-model"
@@ -114,15 +111,15 @@ def test_reply_without_code_is_a_recorded_failure(server):
 
 @pytest.mark.parametrize("server", [["error", "error", GOOD.format(k=3.0)]], indirect=True)
 def test_server_errors_are_retried(server):
-    result = server.operator(max_retries=2).mutate(PARENT, RNG)
-    assert result.source is not None and result.detail["attempts"] == 3 and len(result.detail["errors"]) == 2
+    result = server.operator(max_retries=2).mutate(PARENT, RNG)  # the openai client's retries, with its backoff
+    assert result.source is not None and "s.min_clearance / 3.0" in result.source and len(server.requests) == 3
 
 
 @pytest.mark.parametrize("server", [["hang", "error"]], indirect=True)
 def test_timeouts_then_recorded_failure_never_a_guess(server):
     result = server.operator(max_retries=1).mutate(PARENT, RNG)
-    assert result.source is None and "failed 2 times" in result.error
-    assert len(result.detail["errors"]) == 2
+    assert result.source is None and "the API failed" in result.error and "after 2 attempts" in result.error
+    assert len(server.requests) == 2 and "500" in result.detail["error"]
 
 
 def test_extract_code():
@@ -146,3 +143,16 @@ def test_ga_with_llm_operator(server, tmp_path):
     assert [d.validation.rule for d in first.discarded] == ["syntax"]  # the broken reply: discarded, counted
     assert len(first.failures) == 1 and "no risk_alpha code" in first.failures[0]["error"]  # the empty one
     assert result.discarded_share() > 0
+
+
+def test_an_endpoint_where_nothing_listens_stops_the_run():
+    import socket
+
+    from sb3_guider.common.llm import LLMEndpointError
+
+    with socket.socket() as probe:  # a port where nothing listens
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    operator = LLMOperator(model="m", base_url=f"http://127.0.0.1:{port}/v1", api_key="k", timeout=0.5, max_retries=0)
+    with pytest.raises(LLMEndpointError, match=f"cannot reach the LLM endpoint http://127.0.0.1:{port}/v1"):
+        operator.mutate(PARENT, RNG)

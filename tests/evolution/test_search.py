@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from guider_envs import ScenarioConfig
+from sb3_guider.evaluation.compare import ADA_PROGRAM
 from sb3_guider.evaluation.seeds import EVALUATION_SEEDS, EVOLUTION_SEEDS
 from sb3_guider.evolution import CachedValidator, EvolutionConfig, ProgramOperator, SandboxLimits, run_evolution
-from sb3_guider.evolution.compare import ADA_PROGRAM
 from sb3_guider.evolution.operators import PARAMETRIC_SEEDS
 from sb3_guider.evolution.restricted import random_situations
 from sb3_guider.evolution.risk import deploy_unchecked
-from sb3_guider.evolution.search import (
+from sb3_guider.experiments.risk_search import (
     HELDOUT_BLOCK,
     TEST_BLOCKS,
     ConstantTuner,

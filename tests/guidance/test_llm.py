@@ -191,7 +191,7 @@ def _dead_url():
 
 
 def test_an_endpoint_where_nothing_listens_is_fatal_at_the_first_request(monkeypatch):
-    from sb3_guider.guidance.llm import LLMEndpointError
+    from sb3_guider.common.llm import LLMEndpointError
 
     url = _dead_url()
     teacher = _teacher(url, monkeypatch, max_retries=1, n_samples=5)

@@ -1,0 +1,78 @@
+"""
+``guider risk-search {search,prove}``: the low-noise search for risk functions and its paired proof on test scenarios
+(:mod:`sb3_guider.experiments.risk_search`).
+
+``search`` runs the pilot, the GA with constants tuned per candidate and the held-out re-score of the finalists in
+``--out`` (resumable); ``prove`` plays the winner against Ada's rule, the best constant and ART-IQN's forecaster on
+the test protocol's conditions with paired bootstrap intervals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_risk_search_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``guider risk-search``."""
+    parser = subparsers.add_parser(
+        "risk-search", help="the low-noise risk-function search and its proof on test scenarios", description=__doc__
+    )
+    commands = parser.add_subparsers(dest="risk_command", required=True)
+    search = commands.add_parser("search", help="the low-noise search (pilot, GA with tuned constants, held-out finalists)")
+    search.add_argument("--env", choices=["maritime", "terrestrial"], default="maritime")
+    search.add_argument("--checkpoints", nargs="+", required=True)
+    search.add_argument("--out", required=True)
+    search.add_argument("--population", type=int, default=8)
+    search.add_argument("--generations", type=int, default=3)
+    search.add_argument("--seed", type=int, default=0)
+    search.add_argument("--tuning-trials", type=int, default=5)
+    search.add_argument("--sampler", choices=["tpe", "cmaes"], default="tpe")
+    search.add_argument("--target-se", type=float, default=0.03)
+    search.add_argument("--min-trials", type=int, default=1)
+    search.add_argument("--max-trials", type=int, default=3)
+    search.add_argument("--heldout-trials", type=int, default=4)
+    search.add_argument("--finalists", type=int, default=3)
+    proof = commands.add_parser("prove", help="the evolved program against Ada, the best constant and ART on test scenarios")
+    proof.add_argument("--env", choices=["maritime", "terrestrial"], default="maritime")
+    proof.add_argument("--program", default=None, help="the evolved program (default: the search's winner)")
+    proof.add_argument("--constant", type=float, default=None, help="default: the search's tuned constant")
+    proof.add_argument("--search", default=None, help="a finished search folder (gives --program and --constant)")
+    proof.add_argument("--checkpoints", nargs="+", required=True)
+    proof.add_argument("--trials", type=int, default=4)
+    proof.add_argument("--out", default=None)
+    proof.add_argument("--offset", type=int, default=0, help="first test seed per condition (a replication)")
+    proof.add_argument("--no-art", action="store_true", help="leave ART-IQN out")
+    proof.add_argument("--name", default="proof.json", help="file name of the result in --out")
+    parser.set_defaults(func=risk_search_main)
+    return parser
+
+
+def risk_search_main(args: argparse.Namespace) -> int:
+    """Run ``guider risk-search search`` or ``guider risk-search prove``."""
+    from sb3_guider.experiments.risk_search import constant_value, dumps, prove, run_search
+
+    if args.risk_command == "search":
+        run_search(
+            args.env, args.checkpoints, args.out, args.population, args.generations, args.seed, args.tuning_trials,
+            args.sampler, args.target_se, args.min_trials, args.max_trials, args.heldout_trials, args.finalists,
+        )  # fmt: skip
+    else:
+        from pathlib import Path
+
+        program = Path(args.program).read_text() if args.program else None
+        constant = args.constant
+        if args.search is not None:
+            finals = json.loads((Path(args.search) / "search.json").read_text())["finalists"]
+            by_name = {f["name"]: f for f in finals["finalists"]}
+            program = program or by_name[finals["winner"]]["source"]
+            if constant is None and "best-constant" in by_name:
+                constant = constant_value(by_name["best-constant"]["source"])
+        if program is None or constant is None:
+            raise ValueError("give --program and --constant, or --search with a finished search")
+        result = prove(
+            args.env, program, float(constant), args.checkpoints, args.trials, args.out, args.offset, not args.no_art,
+            args.name,
+        )  # fmt: skip
+        print(dumps({"table": result["table"], "evolved_minus": result["evolved_minus"]}))
+    return 0
