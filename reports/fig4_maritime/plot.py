@@ -1,6 +1,6 @@
-"""Figures and numbers of the reduced-budget Fig. 4 / Fig. 6 experiment (run ``run.sh`` first).
+"""Figures and numbers of the reduced-budget Fig. 4 / Fig. 6 experiment (train the runs of README.md first).
 
-    python reports/fig4_maritime/plot.py [RUNS [OUT]]   # RUNS: run.sh's folder; OUT: default this script's folder
+    python reports/fig4_maritime/plot.py [RUNS [OUT]]   # RUNS: the runs' folder; OUT: default this script's folder
     python reports/fig4_maritime/plot.py results/fig4_terrestrial reports/fig4_terrestrial
 
 Copies every finished run's ``curve.csv`` to ``OUT/curves/<run>.csv`` and its ``evaluations.csv`` (runs made with
