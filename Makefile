@@ -27,6 +27,8 @@ test: lint type pytest docs
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	# the layers of docs/layout.md (.importlinter): a package imports only the layers below it
+	$(VENV)/bin/lint-imports --no-cache
 
 type: $(STAMP)
 	$(VENV)/bin/mypy sb3_guider envs

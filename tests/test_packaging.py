@@ -67,7 +67,9 @@ def test_shipped_names_work_from_any_folder(tmp_path, monkeypatch):
 
     assert load_preset("quick", "iqn") == load_preset(config_root() / "train" / "quick.yml", "iqn")
     assert load_tune_preset("quick").n_timesteps == load_tune_preset(config_root() / "tune" / "quick.yml").n_timesteps
-    with pytest.raises(ValueError, match=r"no preset file 'nope' \(shipped: iqn_maritime, iqn_terrestrial, quick\)"):
+    with pytest.raises(
+        ValueError, match=r"no shipped train file named 'nope' \(shipped: iqn_maritime, iqn_terrestrial, quick;"
+    ):
         load_preset("nope", "iqn")
 
 

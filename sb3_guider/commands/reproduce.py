@@ -51,7 +51,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from sb3_guider.common.resources import shipped, shipped_names
+from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config, shipped
 from sb3_guider.common.stages import StageLog, config_hash, file_digest
 
 STAGES = ("distill", "train", "safety", "evolve", "evaluate", "report")
@@ -144,39 +144,22 @@ def load_reproduce_preset(preset: str) -> tuple[dict[str, Any], Path]:
     :param preset: ``quick``, ``paper`` (files in ``zoo_configs/reproduce/``) or the path of a YAML file.
     :return: ``(preset, the file it came from)``; relative paths in it are resolved against that file's folder.
     """
-    import yaml
-
-    path = Path(preset)
-    if not path.suffix:
-        path = PRESET_DIR / f"{preset}.yml"
-        if not path.is_file():
-            names = ", ".join(shipped_names("reproduce"))
-            raise ValueError(f"--preset: no preset named {preset!r} (shipped: {names or 'none found'}; or give a YAML path)")
-    elif not path.is_file():
-        raise ValueError(f"--preset: no preset file {str(path)!r}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise ValueError(f"--preset {path}: not valid YAML: {error}") from error
-    if not isinstance(data, dict):
-        raise ValueError(f"--preset {path}: expected a mapping, got {type(data).__name__}")
+    path = resolve_config(preset, "reproduce", "--preset")
+    data = read_yaml_mapping(path, f"--preset {path}")
     _check_preset(data, path)
     return data, path
 
 
 def _check_preset(data: dict[str, Any], path: Path) -> None:
     """Check the sections and keys of a preset; resolve its per-environment files against ``path``'s folder."""
-    unknown = sorted(set(data) - {"name", "seeds", "envs", *PRESET_SECTIONS, *OPTIONAL_SECTIONS})
-    if unknown:
-        raise ValueError(f"--preset {path}: unknown key(s) {unknown}")
+    where = f"--preset {path}"
+    check_keys(where, data, {"name", "seeds", "envs", *PRESET_SECTIONS, *OPTIONAL_SECTIONS})
     for section, keys in {**PRESET_SECTIONS, **OPTIONAL_SECTIONS}.items():
         if section in OPTIONAL_SECTIONS and section not in data:
             continue
-        if not isinstance(data.get(section), dict):
-            raise ValueError(f"--preset {path}: missing section {section!r} (a mapping)")
-        extra = sorted(set(data[section]) - keys)
-        if extra:
-            raise ValueError(f"--preset {path}: unknown key(s) {extra} in {section!r}; allowed: {sorted(keys)}")
+        if section not in data:
+            raise ValueError(f"{where}: missing section {section!r} (a mapping)")
+        check_keys(where, data[section], keys, section)
     seeds = data.get("seeds")
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds):
         raise ValueError(f"--preset {path}: seeds must be a non-empty list of non-negative integers, got {seeds!r}")
@@ -497,7 +480,7 @@ def _begin(unit: Unit, log: StageLog, prefix: str) -> str | None:
 
 def _run_command(argv: list[str], log_file: str | None = None) -> int:
     """Run one ``guider`` sub-command in this process (output to ``log_file`` when given); its exit status."""
-    from sb3_guider.cli import build_parser
+    from sb3_guider.commands.parser import build_parser
 
     with contextlib.ExitStack() as stack:
         if log_file is not None:

@@ -61,7 +61,7 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_guider.common.callbacks import LearningCurveCallback, TrainingProgressCallback
-from sb3_guider.common.resources import shipped, shipped_names
+from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config
 from sb3_guider.common.stages import file_digest
 
 #: Preset keys that configure the run rather than the algorithm.
@@ -186,24 +186,11 @@ def load_preset(path: str | os.PathLike[str] | None, algo: str) -> tuple[dict[st
     """
     if path is None:
         return {}, {}
-    import yaml
-
-    file = Path(path)
-    if not file.is_file() and not file.suffix and str(file) == file.name and shipped("train", f"{file}.yml").is_file():
-        file = shipped("train", f"{file}.yml")  # a shipped preset's name (quick, iqn_maritime, ...), from any folder
-    if not file.is_file():
-        raise ValueError(f"--config: no preset file {str(file)!r} (shipped: {', '.join(shipped_names('train'))})")
-    try:
-        data = yaml.safe_load(file.read_text()) or {}
-    except yaml.YAMLError as error:
-        raise ValueError(f"--config {file}: not valid YAML: {error}") from error
-    if not isinstance(data, dict):
-        raise ValueError(f"--config {file}: expected a mapping of hyperparameters, got {type(data).__name__}")
+    file = resolve_config(os.fspath(path), "train", "--config")  # a path, or a shipped name (quick, iqn_maritime)
+    data = read_yaml_mapping(file, f"--config {file}")
     parameters = inspect.signature(algorithm_class(algo).__init__).parameters
     allowed = (set(parameters) - {"self", *RESERVED_KEYS}) | set(RUN_KEYS)
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise ValueError(f"--config {file}: unknown key(s) {unknown} for {algo}; allowed: {sorted(allowed)}")
+    check_keys(f"--config {file} ({algo})", data, allowed)
     run = {k: data[k] for k in RUN_KEYS if k in data}
     for key, value in run.items():
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:

@@ -68,7 +68,7 @@ from sb3_guider.commands.train import (
     load_preset,
     timesteps_for,
 )
-from sb3_guider.common.resources import shipped, shipped_names
+from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config
 from sb3_guider.common.stages import config_hash, file_digest
 from sb3_guider.evaluation.seeds import TUNING_HELDOUT_SEEDS, TUNING_SEEDS
 
@@ -300,16 +300,6 @@ def _fail(where: str, message: str) -> ValueError:
     return ValueError(f"{where}: {message}")
 
 
-def _mapping(where: str, value: Any, allowed: Sequence[str] | frozenset[str] | None = None) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise _fail(where, f"expected a mapping, got {type(value).__name__}")
-    if allowed is not None:
-        unknown = sorted(set(value) - set(allowed))
-        if unknown:
-            raise _fail(where, f"unknown key(s) {unknown}; allowed: {sorted(allowed)}")
-    return value
-
-
 def _positive_int(where: str, key: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise _fail(where, f"{key} must be an integer >= {minimum}, got {value!r}")
@@ -324,7 +314,7 @@ def _number(where: str, key: str, value: Any) -> float:
 
 def _param_spec(where: str, name: str, raw: Any, default: Any) -> ParamSpec:
     where = f"{where}: search_space.{name}"
-    raw = _mapping(where, raw, PARAM_KEYS)
+    raw = check_keys(where, raw, PARAM_KEYS)
     if "choices" in raw:
         if set(raw) != {"choices"} or not isinstance(raw["choices"], list) or not raw["choices"]:
             raise _fail(where, "a categorical dimension is {choices: [a, b, ...]} and nothing else")
@@ -385,7 +375,7 @@ def _run_settings(where: str, file: Path, data: dict[str, Any]) -> tuple[dict[st
 
 def _scenario(where: str, env: str, raw: Any) -> dict[str, Any]:
     where = f"{where}: scenario"
-    scenario = {**SCENARIO_DEFAULTS, "vortices": 6 if env == "maritime" else 0, **_mapping(where, raw, SCENARIO_KEYS)}
+    scenario = {**SCENARIO_DEFAULTS, "vortices": 6 if env == "maritime" else 0, **check_keys(where, raw, SCENARIO_KEYS)}
     for key in ("robots", "max_steps"):
         _positive_int(where, key, scenario[key])
     for key in ("obstacles", "vortices"):
@@ -409,11 +399,11 @@ def _counts(where: str, data: dict[str, Any]) -> dict[str, int]:
 
 
 def _pruner(where: str, raw: Any) -> dict[str, Any]:
-    pruner = dict(_mapping(f"{where}: pruner", raw))
+    pruner = dict(check_keys(f"{where}: pruner", raw))
     kind = pruner.pop("type", "median")
     if kind not in PRUNER_KEYS:
         raise _fail(where, f"pruner.type must be one of {sorted(PRUNER_KEYS)}, got {kind!r}")
-    _mapping(f"{where}: pruner ({kind})", pruner, PRUNER_KEYS[kind])
+    check_keys(f"{where}: pruner ({kind})", pruner, PRUNER_KEYS[kind])
     try:
         make_pruner({"type": kind, **pruner})  # bad values (a percentile of 120) fail now
     except ValueError as error:
@@ -422,7 +412,7 @@ def _pruner(where: str, raw: Any) -> dict[str, Any]:
 
 
 def _search_space(where: str, raw: Any, hyper: dict[str, Any]) -> tuple[ParamSpec, ...]:
-    space_raw = _mapping(f"{where}: search_space", raw)
+    space_raw = check_keys(f"{where}: search_space", raw)
     if not space_raw:
         raise _fail(where, "search_space is empty: name at least one parameter, e.g. percentile: {low: 75.0, high: 97.0}")
     guidance, algorithm = guidance_defaults(), algorithm_defaults()
@@ -435,31 +425,15 @@ def _search_space(where: str, raw: Any, hyper: dict[str, Any]) -> tuple[ParamSpe
     return tuple(specs)
 
 
-def _shipped_if_named(file: Path, kind: str) -> Path:
-    """A bare name that is no file here (``quick``) means the shipped preset ``configs/<kind>/quick.yml``."""
-    if file.is_file() or file.suffix or str(file) != file.name:
-        return file
-    candidate = shipped(kind, f"{file.name}.yml")
-    return candidate if candidate.is_file() else file
-
-
 def load_tune_preset(path: str | os.PathLike[str]) -> TunePreset:
     """
     Read and check a tune preset; every error names the file and the key.
 
     :param path: The YAML file, or the name of a shipped one (``quick``, ``maritime``).
     """
-    import yaml
-
-    file = _shipped_if_named(Path(path), "tune")
+    file = resolve_config(os.fspath(path), "tune", "--config")
     where = f"--config {file}"
-    if not file.is_file():
-        raise ValueError(f"--config: no tune preset {str(file)!r} (shipped: {', '.join(shipped_names('tune'))})")
-    try:
-        data = yaml.safe_load(file.read_text()) or {}
-    except yaml.YAMLError as error:
-        raise _fail(where, f"not valid YAML: {error}") from error
-    data = _mapping(where, data, PRESET_KEYS)
+    data = check_keys(where, read_yaml_mapping(file, where), PRESET_KEYS)
     env = data.get("env", "maritime")
     if env not in ("maritime", "terrestrial"):
         raise _fail(where, f"env must be maritime or terrestrial, got {env!r}")
@@ -481,7 +455,7 @@ def load_tune_preset(path: str | os.PathLike[str]) -> TunePreset:
         n_trials=n_trials,
         objective=objective,
         scenario=_scenario(where, env, data.get("scenario", {})),
-        sampler=dict(_mapping(f"{where}: sampler", data.get("sampler", {}), SAMPLER_KEYS)),
+        sampler=dict(check_keys(f"{where}: sampler", data.get("sampler", {}), SAMPLER_KEYS)),
         pruner=_pruner(where, data.get("pruner", {"type": "median"})),
         search_space=_search_space(where, data.get("search_space", {}), hyper),
         **_counts(where, data),

@@ -76,7 +76,7 @@ def read_yaml_mapping(path: Path, where: str) -> dict[str, Any]:
     return check_keys(where, {} if data is None else data, None)
 
 
-def check_keys(where: str, mapping: Any, allowed: Iterable[str] | None, section: str | None = None) -> dict[str, Any]:
+def check_keys(where: str, mapping: Any, allowed: Iterable[str] | None = None, section: str | None = None) -> dict[str, Any]:
     """
     Refuse what is not a mapping, and keys outside ``allowed``, in the one error style of every config file.
 

@@ -384,7 +384,7 @@ def test_a_safety_section_adds_the_privileged_distillation_and_the_veto_rows(tmp
     [
         ({"safety": {"horizon": 3}}, "unknown key(s) ['horizon'] in 'safety'"),
         ({"safety": {"rounds": 1}, "train": {"algos": ["iqn"]}}, "train.algos needs pgm_iqn"),
-        ({"safety": 3}, "'safety' (a mapping)"),
+        ({"safety": 3}, "expected a mapping in 'safety'"),
     ],
 )
 def test_bad_safety_sections_are_rejected(tmp_path, changes, message):

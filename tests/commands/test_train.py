@@ -134,7 +134,7 @@ def test_train_with_a_learner_process_keeps_every_update_and_resumes(tmp_path, p
         ("learning_rate: 1e-4\n", [], "must be a number"),
         ("n_slots: 0\n", [], "n_slots must be a positive integer"),
         ("- 1\n", [], "expected a mapping"),
-        ("target_mode: greedy\n", ["--algo", "ieqn"], "unknown key(s) ['target_mode'] for ieqn"),
+        ("target_mode: greedy\n", ["--algo", "ieqn"], "(ieqn): unknown key(s) ['target_mode']"),
         (TINY, ["--guidance", "missing.pt"], "--guidance: no PGM file"),
         (TINY, ["--percentile", "100"], "--percentile"),
         (TINY, ["--threads", "0"], "--threads must be >= 1"),
@@ -163,7 +163,7 @@ def test_train_runs_on_the_requested_threads_and_gives_the_caller_its_setting_ba
 
 def test_missing_preset_and_timesteps_exit_2(tmp_path, capsys):
     assert main(["train", "--timesteps", "100", "--out", str(tmp_path), "--config", str(tmp_path / "no.yml")]) == 2
-    assert "no preset file" in capsys.readouterr().err
+    assert "no.yml not found" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path)]) == 2
     assert "--timesteps" in capsys.readouterr().err
 

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from sb3_guider.cli import main
-from sb3_guider.evolution.cli import _check_resume
+from sb3_guider.commands.evolve import _check_resume
 from sb3_guider.evolution.ga import CONFIG_FILE, SCORES_FILE
 
 

@@ -7,10 +7,10 @@ import pytest
 
 from guider_envs import ScenarioConfig
 from sb3_guider import IQN, MultiRobotReplayBuffer, MultiRobotVecEnv
+from sb3_guider.commands.evolve import add_evolve_parser
 from sb3_guider.evaluation.fitness import DeploymentFitness, fitness_protocol
 from sb3_guider.evaluation.seeds import EVOLUTION_SEEDS
 from sb3_guider.evolution import load_seed_library
-from sb3_guider.evolution.cli import add_evolve_parser
 
 
 def test_fitness_protocol_is_the_held_out_scenario():

@@ -1,8 +1,4 @@
-"""``guider evolve``: the risk-function search from the command line.
-
-Add to ``sb3_guider/cli.py``: ``from sb3_guider.evolution.cli import add_evolve_parser`` and, where the sub-parsers
-are made, ``add_evolve_parser(subparsers)``; the sub-command sets ``func=evolve_main``.
-"""
+"""``guider evolve``: the paper's risk-function evolution (GUIDER Phase 2) with the deployment fitness of Eq. 5."""
 
 from __future__ import annotations
 
