@@ -269,8 +269,8 @@ def run_distill(args: argparse.Namespace) -> dict[str, Any]:
     label_cfg = {"upstream": digest, "teacher": teacher.identity}
 
     def label() -> dict[str, Any]:
-        from sb3_guider.guidance import LabelStore, label_snapshots, load_snapshots
         from sb3_guider.common.llm import LLMEndpointError
+        from sb3_guider.guidance import LabelStore, label_snapshots, load_snapshots
 
         snapshots = load_snapshots(snap_path)
         keys = {s.key for s in snapshots}
