@@ -104,6 +104,21 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of the algorithm and of the scenarios")
     parser.add_argument("--guidance", default=None, help="a PGM file (guider distill's pgm.pt): PGM-IQN exploration")
     parser.add_argument("--percentile", type=float, default=90.0, help="uncertainty trigger percentile of the guidance")
+    parser.add_argument(
+        "--guidance-mode", choices=["sign_safe", "literal", "additive"], default="sign_safe",
+        help="how the PGM's prior reshapes the acting values (PGMGuidance's mode; additive lets a recommended action "
+        "with the lowest Q win)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--guidance-veto", type=float, default=None, metavar="THRESHOLD",
+        help="training-time collision veto from the PGM's safety head (guider distill --teacher simulator): an action "
+        "whose predicted collision probability exceeds THRESHOLD is replaced by the best one under it; the executed "
+        "action is what enters the replay buffer",
+    )  # fmt: skip
+    parser.add_argument(
+        "--guided-exploration", action="store_true",
+        help="a triggered slot's epsilon-random action is drawn from the PGM's prior instead of uniformly",
+    )  # fmt: skip
     parser.add_argument("--tensorboard", default=None, help="tensorboard log folder")
     parser.add_argument("--checkpoint-every", type=int, default=100_000, help="slot steps between checkpoints")
     parser.add_argument(
@@ -375,6 +390,31 @@ def load_newest_checkpoint(
 # ---------------------------------------------------------------------- the command
 
 
+def _guidance(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The ``--guidance`` PGM file (path, digest) and the PGMGuidance options that differ from the defaults."""
+    options = {"mode": args.guidance_mode, "veto_threshold": args.guidance_veto, "guided_exploration": args.guided_exploration}
+    defaults = {"mode": "sign_safe", "veto_threshold": None, "guided_exploration": False}
+    # only what differs from the defaults, so that the run.json of earlier guided runs stays what it was
+    changed = {k: v for k, v in options.items() if v != defaults[k]}
+    if args.guidance is None:
+        if changed:
+            raise ValueError("--guidance-mode, --guidance-veto and --guided-exploration need --guidance PGM")
+        return None
+    from sb3_guider.guidance import PolicyGuidanceModel
+
+    if not Path(args.guidance).is_file():
+        raise ValueError(f"--guidance: no PGM file {args.guidance!r} (guider distill writes DIR/pgm.pt)")
+    pgm = PolicyGuidanceModel.load(args.guidance)  # a wrong file fails here, not after the env is built
+    if args.guidance_veto is not None and not 0.0 < args.guidance_veto < 1.0:
+        raise ValueError(f"--guidance-veto must be in (0, 1), got {args.guidance_veto}")
+    if args.guidance_veto is not None and pgm.safety_head is None:
+        raise ValueError(f"--guidance-veto: {args.guidance} has no safety head (guider distill --teacher simulator makes one)")
+    guidance: dict[str, Any] = {"path": str(Path(args.guidance).resolve()), "digest": file_digest(args.guidance)}
+    if changed:
+        guidance["options"] = changed
+    return guidance
+
+
 def _resolve(args: argparse.Namespace) -> dict[str, Any]:
     """Preset + flags -> the run configuration, every check before anything is built."""
     run, hyper = load_preset(args.config, args.algo)
@@ -403,14 +443,7 @@ def _resolve(args: argparse.Namespace) -> dict[str, Any]:
             raise ValueError(f"{flag} must be >= {low}, got {value}")
     if not 0.0 < args.percentile < 100.0:
         raise ValueError(f"--percentile must be in (0, 100), got {args.percentile}")
-    guidance = None
-    if args.guidance is not None:
-        from sb3_guider.guidance import PolicyGuidanceModel
-
-        if not Path(args.guidance).is_file():
-            raise ValueError(f"--guidance: no PGM file {args.guidance!r} (guider distill writes DIR/pgm.pt)")
-        PolicyGuidanceModel.load(args.guidance)  # a wrong file fails here, not after the env is built
-        guidance = {"path": str(Path(args.guidance).resolve()), "digest": file_digest(args.guidance)}
+    guidance = _guidance(args)
     return {
         "algo": args.algo,
         "env": args.env,
@@ -597,7 +630,8 @@ def _callbacks(
     if config["guidance"] is not None:
         from sb3_guider.guidance import PGMGuidance
 
-        callbacks.append(PGMGuidance(config["guidance"]["path"], percentile=args.percentile, verbose=args.verbose))
+        options = config["guidance"].get("options", {})
+        callbacks.append(PGMGuidance(config["guidance"]["path"], percentile=args.percentile, verbose=args.verbose, **options))
     if args.eval_every > 0:  # evaluations do not change training (tested), so they stay out of run.json
         from sb3_guider.evaluation import GuiderEvalCallback
 

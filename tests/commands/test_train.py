@@ -283,3 +283,40 @@ def test_a_truncated_newest_checkpoint_falls_back_to_the_previous_complete_one(t
         code, err = _train(out, preset, capsys, "--timesteps", "420", "--keep-buffers", "0")
     assert code == 2 and "no checkpoint in" in err
     assert "rl_model_replay_buffer_315_steps.pkl (" in err and "rl_model_replay_buffer_105_steps.pkl (" in err
+
+
+def test_training_time_guidance_options_reach_pgm_guidance_and_run_json(tmp_path, preset, capsys, monkeypatch):
+    import sb3_guider.guidance as guidance
+
+    pgm = PolicyGuidanceModel(PGMConfig(d_model=16, n_heads=2, n_layers=1, d_ff=32, safety_head=True)).save(tmp_path / "p.pt")
+    seen = []
+
+    class Recording(guidance.PGMGuidance):
+        def __init__(self, *args, **kwargs):
+            seen.append(kwargs)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(guidance, "PGMGuidance", Recording)
+    flags = ("--guidance", str(pgm), "--guidance-veto", "0.4", "--guided-exploration", "--guidance-mode", "additive")
+    code, summary = _train(tmp_path / "run", preset, capsys, "--timesteps", "210", *flags)
+    assert code == 0 and summary["num_timesteps"] == 210
+    options = {"mode": "additive", "veto_threshold": 0.4, "guided_exploration": True}
+    assert {k: seen[0][k] for k in options} == options
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["guidance"]["options"] == options
+    plain = tmp_path / "plain"  # the defaults leave run.json as earlier guided runs wrote it
+    assert _train(plain, preset, capsys, "--timesteps", "105", "--guidance", str(pgm))[0] == 0
+    assert "options" not in json.loads((plain / "run.json").read_text())["guidance"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--guided-exploration"], "need --guidance PGM"),
+        (["--guidance", "PGM", "--guidance-veto", "0.5"], "has no safety head"),
+        (["--guidance", "PGM", "--guidance-veto", "1.5"], "--guidance-veto must be in (0, 1)"),
+    ],
+)
+def test_bad_training_time_guidance_options_exit_2(tmp_path, preset, capsys, extra, message):
+    pgm = str(_tiny_pgm(tmp_path / "pgm.pt"))  # no safety head
+    code, err = _train(tmp_path / "run", preset, capsys, "--timesteps", "105", *[pgm if a == "PGM" else a for a in extra])
+    assert code == 2 and message in err
