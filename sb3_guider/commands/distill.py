@@ -249,16 +249,18 @@ def run_distill(args: argparse.Namespace) -> dict[str, Any]:
     }
 
     def collect() -> dict[str, Any]:
+        from sb3_guider.evaluation import build_behaviour
         from sb3_guider.guidance import collect_snapshots, save_snapshots
 
         print(f"[distill] collect: {args.snapshots:,} snapshots driven by {args.behaviour} over the curriculum", flush=True)
         snaps = collect_snapshots(
-            args.behaviour,
+            build_behaviour(args.behaviour, seed=args.seed, world=args.env),
             args.snapshots,
             curriculum=paper_curriculum(currents=args.env == "maritime"),
             world=args.env,
             seed=args.seed,
             progress=progress,
+            behaviour_name=args.behaviour,
         )
         save_snapshots(snaps, snap_path)
         return {"n_snapshots": len(snaps)}

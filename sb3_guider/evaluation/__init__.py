@@ -7,7 +7,15 @@ files, the Markdown tables (paper Table 3 format) and the figures. ``guider eval
 """
 
 from sb3_guider.evaluation.callback import EVAL_COLUMNS, GuiderEvalCallback, read_evaluations
-from sb3_guider.evaluation.methods import MethodSpec, Predictor, as_spec, method_factory, register_method, registered_methods
+from sb3_guider.evaluation.methods import (
+    MethodSpec,
+    Predictor,
+    as_spec,
+    build_behaviour,
+    method_factory,
+    register_method,
+    registered_methods,
+)
 from sb3_guider.evaluation.metrics import METRICS, EpisodeRecord, Summary, condition_metrics, summarise
 from sb3_guider.evaluation.protocol import Condition, Protocol, load_protocol, protocol_from_dict
 from sb3_guider.evaluation.report import (
@@ -44,6 +52,7 @@ __all__ = [
     "Summary",
     "WorkUnit",
     "as_spec",
+    "build_behaviour",
     "condition_metrics",
     "episode_record",
     "evaluate",

@@ -29,6 +29,7 @@ from sb3_guider.common.risk import ConstantRisk, RiskAdapter
 from sb3_guider.common.risk_adapters import AdaRisk, ARTRisk
 from sb3_guider.common.stages import file_digest
 from sb3_guider.evolution.risk import load_validated
+from sb3_guider.guidance.policies import load_model
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
 
@@ -230,7 +231,7 @@ class RiskAdaptedModel:
 
 
 def _load_iqn(checkpoint: str, device: str = "cpu") -> IQN:
-    return IQN.load(checkpoint, device=device)
+    return load_model(IQN, checkpoint, device=device)  # a PGM-guided checkpoint too, of this version or an older one
 
 
 def make_veto(veto: str | None, threshold: float = 0.5) -> Any:
@@ -285,7 +286,7 @@ def make_art_iqn(
 
 def make_ieqn(checkpoint: str, alpha: float = 1.0, device: str = "cpu") -> RiskAdaptedModel:
     """Factory of IEQN (risk-neutral by default: the mean-greedy expectile action)."""
-    return RiskAdaptedModel(IEQN.load(checkpoint, device=device), ConstantRisk(alpha))
+    return RiskAdaptedModel(load_model(IEQN, checkpoint, device=device), ConstantRisk(alpha))
 
 
 def make_guider(
@@ -341,6 +342,43 @@ def make_simulator(**config: Any) -> Any:
     return SimulatorTeacher(SimulatorTeacherConfig(**config))
 
 
+def make_random(seed: int | None = None) -> Any:
+    """Factory of the uniformly random policy (:class:`~sb3_guider.guidance.RandomPolicy`), e.g. to collect snapshots."""
+    from sb3_guider.guidance import RandomPolicy
+
+    return RandomPolicy(seed)
+
+
+def build_behaviour(spec: str | Predictor, seed: int | None = None, world: str = "maritime") -> Predictor:
+    """
+    A policy from what a user names: a registered method that needs no checkpoint (``iapf``, ``rvo``, ``planner``,
+    ``random``...), the path of an IQN checkpoint (``.zip``, loaded as it is, acting on its own CVaR level), or an
+    object with ``predict`` (returned as is). ``guider distill --behaviour`` resolves its value here.
+
+    :param spec: The name, path or policy.
+    :param seed: Seed of a factory that takes one (``random``).
+    :param world: World of a factory that takes one (``planner``).
+    :raises ValueError: an unknown name, or a method that needs more than a seed and a world.
+    """
+    import inspect
+
+    if not isinstance(spec, str):
+        return spec
+    if spec.endswith(".zip") or Path(spec).exists():
+        return _load_iqn(spec)
+    if spec not in _REGISTRY:
+        raise ValueError(
+            f"unknown behaviour policy {spec!r}; use an IQN checkpoint path or one of {', '.join(registered_methods())}"
+        )
+    factory = _REGISTRY[spec]
+    parameters = inspect.signature(factory).parameters
+    kwargs = {k: v for k, v in {"seed": seed, "world": world}.items() if k in parameters}
+    try:
+        return factory(**kwargs)
+    except TypeError as error:
+        raise ValueError(f"behaviour {spec!r} needs arguments (a checkpoint?): {error}") from error
+
+
 def make_pgm(path: str) -> Any:
     """Factory of the Policy Guidance Model acting alone (:class:`~sb3_guider.guidance.PGMPolicy`) from a ``pgm.pt``."""
     from sb3_guider.guidance import PGMPolicy
@@ -364,3 +402,4 @@ register_method("guider-art", make_art_iqn)
 register_method("planner", make_planner)
 register_method("simulator", make_simulator)
 register_method("pgm", make_pgm)
+register_method("random", make_random)

@@ -2,7 +2,9 @@
 
 Offline pipeline: :func:`collect_snapshots` -> :func:`label_snapshots` (a :class:`Teacher` into a :class:`LabelStore`)
 -> :func:`train_pgm` -> :func:`validate_pgm`. Online primitives: :class:`UncertaintyTrigger`, :func:`linear_lambda`,
-:func:`mix_q` (Eq. 4), and :meth:`PolicyGuidanceModel.guidance` (the gated prior).
+:func:`mix_q` (Eq. 4), and :meth:`PolicyGuidanceModel.guidance` (the gated prior); :class:`PGMGuidance` guides IQN's
+collection with them and saves the PGM inside the model's policy, a :class:`GuidedIQNPolicy` (:func:`load_model` loads
+such models, also those of older versions).
 """
 
 from sb3_guider.common.llm import LLMEndpointError
@@ -28,6 +30,7 @@ from sb3_guider.guidance.pgm import (
     validate_safety,
 )
 from sb3_guider.guidance.planner import PlannerConfig, PlannerTeacher
+from sb3_guider.guidance.policies import GUIDED_POLICIES, GuidedIQNPolicy, guide_policy, guided_policy_class, load_model
 from sb3_guider.guidance.simulator_teacher import (
     SimulatorTeacher,
     SimulatorTeacherConfig,
@@ -40,7 +43,6 @@ from sb3_guider.guidance.snapshots import (
     collect_snapshots,
     drive_fleet,
     load_snapshots,
-    make_behaviour,
     save_snapshots,
     snapshot_key,
 )
@@ -55,7 +57,9 @@ __all__ = [
     "COARSE_GROUPS",
     "COARSE_NAMES",
     "FINE_TO_COARSE",
+    "GUIDED_POLICIES",
     "CollisionRisk",
+    "GuidedIQNPolicy",
     "LLMConfig",
     "LLMEndpointError",
     "LLMTeacher",
@@ -88,10 +92,12 @@ __all__ = [
     "collect_snapshots",
     "drive_fleet",
     "dual_confidence_gate",
+    "guide_policy",
+    "guided_policy_class",
     "label_snapshots",
     "linear_lambda",
+    "load_model",
     "load_snapshots",
-    "make_behaviour",
     "mix_q",
     "parse_reply",
     "pgm_loss",

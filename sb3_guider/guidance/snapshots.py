@@ -102,38 +102,6 @@ class RandomPolicy:
         return (actions if obs.ndim > 1 else actions[0]), state
 
 
-def make_behaviour(spec: str | PolicyLike, seed: int | None = None, physics: PhysicsConfig | None = None) -> PolicyLike:
-    """
-    Resolve a behaviour policy: ``"random"``, ``"iapf"``, ``"rvo"``, ``"planner"``, a path to an IQN checkpoint
-    (``.zip``), or an object with ``predict`` (returned as is).
-
-    :param spec: The policy or its name.
-    :param seed: Seed of the random policy.
-    :param physics: Own dynamics of the planner (default Maritime).
-    """
-    if not isinstance(spec, str):
-        return spec
-    if spec == "random":
-        return RandomPolicy(seed)
-    if spec == "iapf":
-        from sb3_guider.baselines import IAPFController
-
-        return IAPFController()
-    if spec == "rvo":
-        from sb3_guider.baselines import RVOController
-
-        return RVOController()
-    if spec == "planner":
-        from sb3_guider.guidance.planner import PlannerTeacher
-
-        return PlannerTeacher(physics=physics if physics is not None else MARITIME_PHYSICS)
-    if spec.endswith(".zip") or Path(spec).exists():
-        from sb3_guider.iqn import IQN
-
-        return IQN.load(spec, device="cpu")
-    raise ValueError(f"unknown behaviour policy {spec!r}; use 'random', 'iapf', 'rvo', 'planner' or an IQN checkpoint path")
-
-
 def _act(policy: PolicyLike, obs: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
     """Actions ``(n,)`` of ``policy`` for ``(n, obs_size)``, each replaced by a random one with probability ``epsilon``."""
     actions, _ = policy.predict(obs.astype(np.float32), deterministic=True)
@@ -145,7 +113,7 @@ def _act(policy: PolicyLike, obs: np.ndarray, epsilon: float, rng: np.random.Gen
 
 
 def collect_snapshots(
-    behaviour: str | PolicyLike = "iapf",
+    behaviour: PolicyLike,
     n_snapshots: int = 10_000,
     curriculum: Curriculum | Sequence[ScenarioConfig] | None = None,
     world: str = "maritime",
@@ -157,6 +125,7 @@ def collect_snapshots(
     seed: int = 0,
     max_decisions: int | None = None,
     progress: bool = False,
+    behaviour_name: str | None = None,
 ) -> list[Snapshot]:
     """
     Run ``behaviour`` through the scenarios of each curriculum stage and record deduplicated snapshots.
@@ -165,7 +134,7 @@ def collect_snapshots(
     probability ``record_prob`` per decision (consecutive frames are nearly identical), and kept only if its
     :attr:`Snapshot.key` is new. Finished worlds are reset with their next scenario.
 
-    :param behaviour: Policy driving all robots (see :func:`make_behaviour`).
+    :param behaviour: Policy driving all robots (by name: :func:`sb3_guider.evaluation.build_behaviour`).
     :param n_snapshots: How many distinct snapshots to return (fewer only if ``max_decisions`` runs out).
     :param curriculum: Stages (a :class:`Curriculum` or scenario configs); default ``paper_curriculum``.
     :param world: ``"maritime"`` or ``"terrestrial"``; picks the physics unless ``physics`` is given.
@@ -177,6 +146,7 @@ def collect_snapshots(
     :param seed: Master seed (scenarios, recording and exploration).
     :param max_decisions: Safety cap on batched steps per stage (default ``50 * share / (record_prob * n_worlds) + 1000``).
     :param progress: Show a tqdm bar of the snapshots kept.
+    :param behaviour_name: Recorded in every snapshot's info (default the policy's class name).
     :return: Snapshots in collection order.
     """
     from guider_envs import WORLD_PHYSICS
@@ -191,8 +161,8 @@ def collect_snapshots(
     if curriculum is None:
         curriculum = paper_curriculum(currents=physics.currents)
     scenarios = [s.scenario for s in curriculum.stages] if isinstance(curriculum, Curriculum) else list(curriculum)
-    policy = make_behaviour(behaviour, seed, physics)
-    name = behaviour if isinstance(behaviour, str) else type(behaviour).__name__
+    policy = behaviour
+    name = behaviour_name if behaviour_name is not None else type(behaviour).__name__
     rng = np.random.default_rng(seed)
     seen: set[str] = set()
     out: list[Snapshot] = []
@@ -241,7 +211,7 @@ def collect_snapshots(
 
 
 def drive_fleet(
-    policy: str | PolicyLike,
+    policy: PolicyLike,
     scenario: ScenarioConfig,
     physics: PhysicsConfig = MARITIME_PHYSICS,
     n_episodes: int = 20,
@@ -251,7 +221,7 @@ def drive_fleet(
     """
     Let ``policy`` drive every robot for ``n_episodes`` episodes (one world each, batched) and report rates.
 
-    :param policy: Policy or its name (see :func:`make_behaviour`).
+    :param policy: The policy (by name: :func:`sb3_guider.evaluation.build_behaviour`).
     :param scenario: Scenario request of every episode.
     :param physics: World physics.
     :param n_episodes: Episodes (worlds), all run in one batch.
@@ -259,7 +229,7 @@ def drive_fleet(
     :param seed: Scenario seed.
     :return: ``success_rate``, ``collision_rate``, ``timeout_rate`` (per robot) and ``mean_steps`` of arrivals.
     """
-    driver = make_behaviour(policy, seed, physics)
+    driver = policy
     env = BatchedWorld(n_episodes, scenario, physics, max_steps=max_steps, seed=seed)
     obs = env.reset()
     arrival_steps = np.zeros(env.active.shape)

@@ -1,7 +1,7 @@
 import numpy as np
 
 from guider_envs import TERRESTRIAL_PHYSICS, BatchedWorld, Scenario, ScenarioConfig
-from sb3_guider.guidance import FINE_TO_COARSE, Label, PlannerTeacher, Snapshot, Teacher, drive_fleet
+from sb3_guider.guidance import FINE_TO_COARSE, Label, PlannerTeacher, RandomPolicy, Snapshot, Teacher, drive_fleet
 
 
 def _obs(goal, velocity=(1.5, 0.0), obstacles=(), robots=()):
@@ -72,7 +72,7 @@ def test_drives_robots_to_goals_better_than_random():
     planner = drive_fleet(
         PlannerTeacher(physics=TERRESTRIAL_PHYSICS), scenario, TERRESTRIAL_PHYSICS, n_episodes=3, max_steps=150
     )
-    rand = drive_fleet("random", scenario, TERRESTRIAL_PHYSICS, n_episodes=3, max_steps=150)
+    rand = drive_fleet(RandomPolicy(0), scenario, TERRESTRIAL_PHYSICS, n_episodes=3, max_steps=150)
     assert planner["success_rate"] >= 0.75
     assert planner["success_rate"] > rand["success_rate"] + 0.5
     assert planner["collision_rate"] <= 0.15

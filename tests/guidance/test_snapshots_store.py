@@ -2,10 +2,13 @@ import numpy as np
 import pytest
 
 from guider_envs import ScenarioConfig, Situation
+from sb3_guider.baselines import IAPFController
 from sb3_guider.guidance import (
     Label,
     LabelFailure,
     LabelStore,
+    PlannerTeacher,
+    RandomPolicy,
     Snapshot,
     collect_snapshots,
     label_snapshots,
@@ -16,13 +19,13 @@ from sb3_guider.guidance import (
 
 def test_collect_deduplicated_and_sized():
     stages = [ScenarioConfig(n_robots=3, n_obstacles=2, n_vortices=2), ScenarioConfig(n_robots=5, n_obstacles=2, n_vortices=2)]
-    snaps = collect_snapshots("random", 200, curriculum=stages, n_worlds=2, record_prob=1.0, seed=3)
+    snaps = collect_snapshots(RandomPolicy(3), 200, curriculum=stages, n_worlds=2, record_prob=1.0, seed=3)
     assert len(snaps) == 200
     assert len({s.key for s in snaps}) == 200
     assert {s.meta["stage"] for s in snaps} == {0, 1}
     assert isinstance(snaps[0].situation, Situation)
     assert snaps[0].obs.shape == (39,)
-    again = collect_snapshots("random", 200, curriculum=stages, n_worlds=2, record_prob=1.0, seed=3)
+    again = collect_snapshots(RandomPolicy(3), 200, curriculum=stages, n_worlds=2, record_prob=1.0, seed=3)
     assert [s.key for s in again] == [s.key for s in snaps]  # reproducible
 
 
@@ -37,7 +40,7 @@ def test_snapshot_key_rounding():
 
 
 def test_save_load_snapshots(tmp_path):
-    snaps = collect_snapshots("iapf", 30, curriculum=[ScenarioConfig()], n_worlds=1, seed=0)
+    snaps = collect_snapshots(IAPFController(), 30, curriculum=[ScenarioConfig()], n_worlds=1, seed=0)
     back = load_snapshots(save_snapshots(snaps, tmp_path / "s.npz"))
     assert [s.key for s in back] == [s.key for s in snaps]
     assert back[0].meta == snaps[0].meta
@@ -122,27 +125,33 @@ def test_label_validation():
     assert Label(5, 1.0).coarse == 2
 
 
-def test_behaviour_specs():
+def test_behaviour_names_resolve_through_the_method_registry(tmp_path):
     from sb3_guider.baselines import IAPFController
-    from sb3_guider.guidance import PlannerTeacher, RandomPolicy, make_behaviour
+    from sb3_guider.evaluation import build_behaviour
+    from sb3_guider.guidance import RandomPolicy
 
-    assert isinstance(make_behaviour("random", 0), RandomPolicy)
-    assert isinstance(make_behaviour("iapf"), IAPFController)
-    assert isinstance(make_behaviour("planner"), PlannerTeacher)
+    assert isinstance(build_behaviour("random", 0), RandomPolicy)
+    assert isinstance(build_behaviour("iapf"), IAPFController)
+    assert build_behaviour("planner", world="terrestrial").physics.currents is False
     policy = RandomPolicy(1)
-    assert make_behaviour(policy) is policy
-    with pytest.raises(ValueError, match="unknown behaviour"):
-        make_behaviour("nope")
-    snaps = collect_snapshots("planner", 20, curriculum=[ScenarioConfig()], n_worlds=1, seed=0)
+    assert build_behaviour(policy) is policy
+    with pytest.raises(ValueError, match=r"unknown behaviour policy 'nope'.*iapf"):
+        build_behaviour("nope")
+    with pytest.raises(ValueError, match="needs arguments"):
+        build_behaviour("iqn")  # a method that needs a checkpoint
+    snaps = collect_snapshots(
+        PlannerTeacher(), 20, curriculum=[ScenarioConfig()], n_worlds=1, seed=0, behaviour_name="planner"
+    )
     assert len(snaps) == 20 and snaps[0].meta["behaviour"] == "planner"
+    assert collect_snapshots(RandomPolicy(0), 5, n_worlds=1, seed=0)[0].meta["behaviour"] == "RandomPolicy"
 
 
 def test_snapshot_collection_shows_a_progress_bar(capsys):
     from sb3_guider.guidance import collect_snapshots
 
-    snaps = collect_snapshots("random", 30, n_worlds=2, seed=0, progress=True)
+    snaps = collect_snapshots(RandomPolicy(0), 30, n_worlds=2, seed=0, progress=True)
     assert len(snaps) == 30
     err = capsys.readouterr().err
     assert "snapshots" in err and "30/30" in err
-    collect_snapshots("random", 10, n_worlds=2, seed=0)
+    collect_snapshots(RandomPolicy(0), 10, n_worlds=2, seed=0)
     assert capsys.readouterr().err == ""
