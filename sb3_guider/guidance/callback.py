@@ -9,8 +9,9 @@ At every collection step, for every active slot: ``U(s)`` (Eq. 2) is tested agai
 ``percentile`` of its last ``window`` values; where it fires, the PGM's dual-confidence prior (Eq. 3) reshapes the
 acting values by Eq. 4 with ``lambda`` annealed linearly from ``lam_start`` to ``lam_end`` over training
 (sign-safe form by default). The replay buffer stores the guided actions; the loss is plain IQN. Guidance is off
-outside collection (``model.predict`` and evaluation callbacks act unguided). The PGM becomes a frozen submodule of
-the policy, so ``model.save`` keeps it and ``IQN.load`` restores it.
+outside collection (``model.predict`` and evaluation callbacks act unguided). The model's policy becomes the guided
+policy of its class (:mod:`sb3_guider.guidance.policies`), which holds the PGM as a frozen submodule, so
+``model.save`` keeps it and ``IQN.load`` restores it.
 
 Beyond the paper (options, off by default so that the paper's form stays as it is):
 
@@ -43,6 +44,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs
 
 from sb3_guider.guidance.mixing import MIX_MODES, MixMode, UncertaintyTrigger, linear_lambda, mix_q
 from sb3_guider.guidance.pgm import BRANCH_COARSE, BRANCH_FINE, BRANCH_NONE, NumpyPGM, PolicyGuidanceModel
+from sb3_guider.guidance.policies import GuidedIQNPolicy, guide_policy
 from sb3_guider.guidance.veto import SafetyVeto
 from sb3_guider.iqn.policies import IQNPolicy, quantile_uncertainty
 
@@ -110,12 +112,12 @@ class PGMGuidance(BaseCallback):
         policy = self.model.policy
         if not isinstance(policy, IQNPolicy):
             raise TypeError(f"PGMGuidance needs an IQN-family policy, got {type(policy).__name__}")
-        self.policy = policy
         source = self._pgm_source
         if source is not None:
-            policy.attach_pgm(source if isinstance(source, PolicyGuidanceModel) else PolicyGuidanceModel.load(source))
-        if not isinstance(policy.pgm, PolicyGuidanceModel):
+            policy = guide_policy(policy, source)  # the model's policy becomes the guided one of its class
+        if not isinstance(policy, GuidedIQNPolicy) or not isinstance(policy.pgm, PolicyGuidanceModel):
             raise ValueError("no PGM given and the model's policy holds none")
+        self.policy = policy
         self.pgm = policy.pgm
         if self.veto_threshold is not None and self.pgm.safety_head is None:
             raise ValueError(
@@ -123,8 +125,9 @@ class PGMGuidance(BaseCallback):
                 "this PGM has only the fine and coarse heads"
             )
         self.numpy_pgm = NumpyPGM(self.pgm)  # frozen during training, so one conversion serves the whole run
-        # SB3 rebuilds the policy from the model's policy_kwargs at load time: record the PGM's config there, so
-        # IQN.load constructs it and fills its weights from the saved state dict.
+        # SB3 rebuilds the policy from the model's policy_class and policy_kwargs at load time: name the guided class
+        # and record the PGM's config there, so IQN.load constructs the PGM and fills its weights from the state dict.
+        self.model.policy_class = type(policy)
         self.model.policy_kwargs = {**self.model.policy_kwargs, "pgm_config": policy.pgm_config}
         self.trigger = UncertaintyTrigger(self.training_env.num_envs, self.window, self.percentile, self.min_history)
 

@@ -295,7 +295,6 @@ class IEQNPolicy(IQNPolicy):
         alpha: float | np.ndarray = 1.0,
         risk_distortion: RiskDistortion | None = None,
         mapper_arch: list[int] | None = None,
-        pgm_config: dict[str, Any] | None = None,
     ):
         if mapper_arch is None:
             mapper_arch = [64]
@@ -318,7 +317,6 @@ class IEQNPolicy(IQNPolicy):
             optimizer_kwargs,
             alpha,
             risk_distortion,
-            pgm_config,
         )
 
     def make_quantile_net(self) -> ImplicitExpectileNetwork:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -290,6 +289,36 @@ def _default_arch(features_extractor_class: type[BaseFeaturesExtractor]) -> tupl
     return [64], [64]
 
 
+#: Constructor arguments that the IQN-family policies took in earlier versions for a part that a subclass in a higher
+#: layer now owns, with what to do when a zip that still passes one cannot be loaded. ``pgm_config``: the Policy
+#: Guidance Model, now in the guided policies of :mod:`sb3_guider.guidance.policies`.
+MOVED_ARGUMENTS: dict[str, str] = {
+    "pgm_config": "the zip holds a PGM-guided model saved by an older sb3_guider; import sb3_guider.guidance before "
+    "loading it (its guided policies take pgm_config), or load it with sb3_guider.guidance.load_model(IQN, path)",
+}
+
+#: ``(policy class, moved argument) -> the subclass that owns the argument``, see :func:`register_argument_owner`.
+_ARGUMENT_OWNERS: dict[tuple[type, str], type] = {}
+
+
+def register_argument_owner(policy_class: type[IQNPolicy], argument: str, owner: type[IQNPolicy]) -> None:
+    """
+    Construct ``owner`` wherever ``policy_class`` is constructed with ``argument``, one of :data:`MOVED_ARGUMENTS`:
+    a zip saved before the argument moved out of ``policy_class`` names ``policy_class`` (pickled by reference) and
+    holds the argument in its ``policy_kwargs``. The higher layer that defines ``owner`` registers it when it is
+    imported, so that this module imports nothing of that layer.
+
+    :param policy_class: An IQN-family policy class (that class only: each subclass has its own owner)
+    :param argument: The moved constructor argument
+    :param owner: A subclass of ``policy_class`` that takes ``argument``
+    """
+    if argument not in MOVED_ARGUMENTS:
+        raise ValueError(f"{argument!r} is not a moved argument ({', '.join(MOVED_ARGUMENTS)})")
+    if not issubclass(owner, policy_class):
+        raise TypeError(f"{owner.__name__} must be a subclass of {policy_class.__name__}")
+    _ARGUMENT_OWNERS[(policy_class, argument)] = owner
+
+
 class IQNPolicy(BasePolicy):
     """
     Policy class with implicit quantile and target networks for IQN, acting on a distorted expectation.
@@ -297,7 +326,9 @@ class IQNPolicy(BasePolicy):
     Acting: ``K = n_tau_act`` base fractions ``u_k`` (``u_k ~ U(0, 1)``, or the midpoint grid ``(k + 0.5) / K`` when
     ``deterministic=True``) are mapped to ``τ_k = α·u_k`` (CVaR_α, one ``α`` per sample) or to ``risk_distortion(u_k)``
     when a distortion is set; the action is ``argmax_a mean_k Z(s, τ_k)[a]``. A :class:`~sb3_guider.common.risk.RiskAdapter`
-    in ``risk_adapter`` overrides ``α`` in :meth:`predict`.
+    in ``risk_adapter`` overrides ``α`` in :meth:`predict`; a ``q_value_hook`` ``(obs, values) -> values`` reshapes the
+    values before the argmax (the PGM guidance during collection, a collision veto). The PGM-guided policies, which
+    keep a Policy Guidance Model with the policy, are its subclasses in :mod:`sb3_guider.guidance.policies`.
 
     :param observation_space: Observation space
     :param action_space: Action space
@@ -320,6 +351,27 @@ class IQNPolicy(BasePolicy):
     quantile_net_target: ImplicitQuantileNetwork
     action_space: spaces.Discrete
 
+    def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+        """
+        Construct the registered owner (:func:`register_argument_owner`) instead of ``cls`` when called with a moved
+        argument (:data:`MOVED_ARGUMENTS`), as ``IQN.load`` calls the class a zip saved by an older version names;
+        Python then calls the owner's ``__init__`` with the same arguments.
+
+        :param args: The constructor's positional arguments
+        :param kwargs: The constructor's keyword arguments
+        :return: A new, uninitialised instance of ``cls`` or of its owner
+        """
+        for argument in sorted(MOVED_ARGUMENTS.keys() & kwargs.keys()):
+            owner = _ARGUMENT_OWNERS.get((cls, argument))
+            if owner is not None:
+                return super().__new__(owner)
+            if not any(issubclass(cls, o) for (_, name), o in _ARGUMENT_OWNERS.items() if name == argument):
+                raise TypeError(
+                    f"{cls.__module__}.{cls.__qualname__} does not take {argument!r} and no registered subclass of it "
+                    f"does: {MOVED_ARGUMENTS[argument]}"
+                )
+        return super().__new__(cls)
+
     def __init__(
         self,
         observation_space: spaces.Space,
@@ -337,7 +389,6 @@ class IQNPolicy(BasePolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         alpha: float | np.ndarray = 1.0,
         risk_distortion: RiskDistortion | None = None,
-        pgm_config: dict[str, Any] | None = None,
     ):
         if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
             # The fused Adam kernel makes a gradient step of Lin's network ~15 % faster on a CPU than the
@@ -384,27 +435,9 @@ class IQNPolicy(BasePolicy):
             "normalize_images": normalize_images,
         }
         self._build(lr_schedule)
-        # Guidance (GUIDER phase 1): a frozen Policy Guidance Model saved with the policy, and a hook that may
-        # reshape the acting values (set by sb3_guider.guidance.PGMGuidance during collection only).
-        self.pgm: nn.Module | None = None
-        self.pgm_config: dict[str, Any] | None = None
+        # A hook that may reshape the acting values: the PGM guidance of sb3_guider.guidance.PGMGuidance during
+        # collection, or a collision veto (sb3_guider.guidance.SafetyVeto) at evaluation
         self.q_value_hook: Callable[[PyTorchObs, th.Tensor], th.Tensor] | None = None
-        if pgm_config is not None:
-            from sb3_guider.guidance.pgm import PGMConfig, PolicyGuidanceModel  # guidance imports this module
-
-            self.attach_pgm(PolicyGuidanceModel(PGMConfig(**pgm_config)))
-
-    def attach_pgm(self, pgm: nn.Module) -> None:
-        """
-        Keep a Policy Guidance Model as a frozen submodule: it is saved and loaded with the policy, never trained.
-
-        :param pgm: A :class:`sb3_guider.guidance.PolicyGuidanceModel`.
-        """
-        pgm = pgm.to(self.device).eval()
-        for parameter in pgm.parameters():
-            parameter.requires_grad_(False)
-        self.pgm = pgm
-        self.pgm_config = asdict(pgm.config)  # type: ignore[call-overload]
 
     def _build(self, lr_schedule: Schedule) -> None:
         """
@@ -660,7 +693,6 @@ class IQNPolicy(BasePolicy):
                 features_extractor_kwargs=self.features_extractor_kwargs,
                 alpha=self.alpha,
                 risk_distortion=self.risk_distortion,
-                pgm_config=self.pgm_config,
             )
         )
         return data
