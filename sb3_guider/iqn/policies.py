@@ -244,38 +244,21 @@ def parameter_ids(networks: Iterable[nn.Module]) -> tuple[int, ...]:
     return tuple(ids)
 
 
-_registrations = [0]  # submodules and parameters that any module registered since this module was imported
-
-
-def _count_registration(module: nn.Module, name: str, value: Any) -> None:
-    _registrations[0] += 1
-
-
-# Assigning a submodule or a parameter to a module (``net.head[0] = nn.Linear(...)``, ``layer.weight = Parameter(...)``,
-# ``load_state_dict(assign=True)``) calls these hooks: a count that did not move means nothing was replaced anywhere
-nn.modules.module.register_module_module_registration_hook(_count_registration)
-nn.modules.module.register_module_parameter_registration_hook(_count_registration)
-
-
 class LayerWatch:
     """
-    Notices a layer or parameter replaced inside ``networks``: :meth:`changed` lists their parameters again
-    (:func:`parameter_ids`) only after torch registered a submodule or parameter in any module (counted by global
-    registration hooks), so that checking costs ~0.3 us instead of ~12 us per network.
+    Notices a layer or parameter replaced inside ``networks`` (``net.head[0] = nn.Linear(...)``,
+    ``load_state_dict(assign=True)``): :meth:`changed` compares the ids of their parameters (:func:`parameter_ids`)
+    with the last call's.
 
     :param networks: The networks to watch
     """
 
     def __init__(self, networks: Iterable[nn.Module]) -> None:
         self.networks = tuple(networks)
-        self._registrations = _registrations[0]
         self._ids = parameter_ids(self.networks)
 
     def changed(self) -> bool:
         """Whether a parameter of the networks is another object than at the last call (or at construction)."""
-        if _registrations[0] == self._registrations:
-            return False
-        self._registrations = _registrations[0]
         ids, self._ids = self._ids, parameter_ids(self.networks)
         return ids != self._ids
 
@@ -343,6 +326,7 @@ class IQNPolicy(BasePolicy):
     :param normalize_images: Whether to normalize images or not, dividing by 255.0 (True by default)
     :param optimizer_class: The optimizer to use, ``th.optim.Adam`` by default
     :param optimizer_kwargs: Additional keyword arguments, excluding the learning rate, to pass to the optimizer
+        (``None``: ``{"fused": True}`` for Adam, the fused kernel; what you pass is used as it is)
     :param alpha: CVaR level in ``(0, 1]`` for acting, a scalar or one value per sample (1 is risk-neutral)
     :param risk_distortion: Optional map ``u -> τ`` (see :mod:`sb3_guider.common.risk`) used instead of CVaR_α
     """
@@ -390,10 +374,10 @@ class IQNPolicy(BasePolicy):
         alpha: float | np.ndarray = 1.0,
         risk_distortion: RiskDistortion | None = None,
     ):
-        if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
-            # The fused Adam kernel makes a gradient step of Lin's network ~15 % faster on a CPU than the
-            # per-parameter loop PyTorch picks by default there; same update rule.
-            optimizer_kwargs = {**(optimizer_kwargs or {}), "fused": True}
+        if optimizer_class is th.optim.Adam and optimizer_kwargs is None:
+            # The default: the fused Adam kernel makes a gradient step of Lin's network ~15 % faster on a CPU than the
+            # per-parameter loop PyTorch picks there; same update rule. Given optimizer_kwargs are used as they are.
+            optimizer_kwargs = {"fused": True}
         super().__init__(
             observation_space,
             action_space,

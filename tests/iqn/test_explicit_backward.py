@@ -26,7 +26,7 @@ from sb3_guider.iqn.explicit_backward import (
 from sb3_guider.iqn.learner_process import _FlatParameters
 from sb3_guider.iqn.policies import LayerWatch
 from sb3_guider.iqn.utils import quantile_huber_loss
-from tests.iqn.test_iqn import _one_thread, multi_robot_venv  # noqa: F401  (_one_thread: an autouse fixture)
+from tests.iqn.test_iqn import multi_robot_venv
 
 
 def _cartpole_model(**policy_kwargs):

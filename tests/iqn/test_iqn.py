@@ -188,3 +188,25 @@ def test_dict_and_image_policies_run(policy):
     obs = model.env.reset()
     assert model.predict(obs, deterministic=True)[0].shape == (1,)
     assert model.policy.uncertainty(obs).shape == (1,)
+
+
+def test_the_optimizer_kwargs_a_user_passes_are_used_as_they_are():
+    venv = MultiRobotVecEnv(scenario=ScenarioConfig(n_robots=3, n_obstacles=2, n_vortices=2), n_worlds=2, seed=0)
+    default = IQN("MultiRobotPolicy", venv, replay_buffer_class=MultiRobotReplayBuffer, seed=0)
+    assert default.policy.optimizer.defaults["fused"] is True  # the documented default for Adam
+    given = IQN("MultiRobotPolicy", venv, replay_buffer_class=MultiRobotReplayBuffer, seed=0,
+                policy_kwargs={"optimizer_kwargs": {"eps": 1e-5}})  # fmt: skip
+    assert given.policy.optimizer.defaults["eps"] == 1e-5 and not given.policy.optimizer.defaults["fused"]
+
+
+def test_importing_the_package_installs_no_process_wide_torch_hooks():
+    import subprocess
+    import sys
+
+    code = (
+        "import torch.nn.modules.module as m; before = (len(m._global_module_registration_hooks), "
+        "len(m._global_parameter_registration_hooks)); import sb3_guider, sb3_guider.guidance, sb3_guider.evaluation; "
+        "after = (len(m._global_module_registration_hooks), len(m._global_parameter_registration_hooks)); "
+        "assert before == after, (before, after)"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
