@@ -3,7 +3,7 @@ import json
 import pytest
 
 from sb3_guider.cli import main
-from sb3_guider.commands.distill import PAPER_VALIDATION, format_summary
+from sb3_guider.experiments.distillation import PAPER_VALIDATION, format_summary
 from sb3_guider.guidance import PolicyGuidanceModel
 
 FILES = ("snapshots.npz", "labels.sqlite", "pgm.pt", "validation.json", "reliability.png", "stages.json")
@@ -69,10 +69,10 @@ def test_summary_handles_empty_branches():
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--behaviour", "missing.zip"], "--behaviour"),
-        (["--snapshots", "5"], "--snapshots"),
-        (["--epochs", "0"], "--epochs"),
-        (["--tau-fine", "1.5"], "--tau-fine"),
+        (["--behaviour", "missing.zip"], "behaviour must be one of"),
+        (["--snapshots", "5"], "snapshots must be >= 10"),
+        (["--epochs", "0"], "epochs must be >= 1"),
+        (["--tau-fine", "1.5"], "tau_fine must be in [0, 1]"),
     ],
 )
 def test_distill_bad_arguments_exit_2(tmp_path, capsys, extra, message):
@@ -108,3 +108,14 @@ def test_distill_with_an_unreachable_llm_fails_at_once_and_a_stage_of_only_failu
     stages = json.loads((tmp_path / "stages.json").read_text())
     assert "finished" in stages["label"] and stages["label"]["counts"]["failures"] == 0
     assert stages["label"]["counts"]["labels"] == stages["collect"]["n_snapshots"]
+
+
+def test_the_distillation_runs_from_python_with_typed_settings(tmp_path):
+    from sb3_guider.experiments.distillation import DistillSettings, run_distill
+
+    with pytest.raises(ValueError, match="teacher must be 'planner' or 'llm'"):
+        DistillSettings(out=str(tmp_path), teacher="oracle")
+    settings = DistillSettings(out=str(tmp_path / "d"), env="terrestrial", snapshots=40, epochs=1, progress=False)
+    result = run_distill(settings)
+    assert result["ran"] == ["collect", "label", "train", "validate"] and (tmp_path / "d" / "pgm.pt").is_file()
+    assert run_distill(settings)["ran"] == []  # resumes: every stage up to date
