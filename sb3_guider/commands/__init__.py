@@ -1,12 +1,10 @@
-"""Sub-commands of the ``guider`` command line that drive whole pipelines.
+"""The ``guider`` sub-commands: one module per sub-command, argparse and printing only.
 
-``guider distill`` (:mod:`sb3_guider.commands.distill`): collect snapshots, label them, train and validate the
-Policy Guidance Model, as resumable stages. ``guider train`` (:mod:`sb3_guider.commands.train`): train IQN or IEQN
-on the curriculum with checkpoints, optional PGM guidance and resume. ``guider tune``
-(:mod:`sb3_guider.commands.tune`): Optuna studies of the guidance settings. ``guider reproduce``
-(:mod:`sb3_guider.commands.reproduce`): the whole pipeline as resumable units, with a report.
-
-Each module exposes ``add_<name>_parser(subparsers)``; heavy imports (torch, SB3) happen inside the command, so that
+Each module exposes ``add_<name>_parser(subparsers)`` (:mod:`sb3_guider.commands.parser` builds the parser from them)
+and turns its arguments into a call of the library: the distillation and the training are
+:mod:`sb3_guider.experiments.distillation` and :mod:`sb3_guider.experiments.training` (typed settings, callable from
+Python), archiving a run :mod:`sb3_guider.experiments.records`, the low-noise search
+:mod:`sb3_guider.experiments.risk_search`. Heavy imports (torch, SB3) happen inside the commands, so that
 ``guider --help`` stays fast.
 """
 

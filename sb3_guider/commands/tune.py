@@ -58,7 +58,10 @@ from optuna.distributions import BaseDistribution
 from optuna.trial import FrozenTrial, TrialState
 
 from guider_envs import WORLD_PHYSICS
-from sb3_guider.commands.train import (
+from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config
+from sb3_guider.common.stages import config_hash, file_digest
+from sb3_guider.evaluation.seeds import TUNING_HELDOUT_SEEDS, TUNING_SEEDS
+from sb3_guider.experiments.training import (
     RESERVED_KEYS,
     RUN_DEFAULTS,
     RUN_KEYS,
@@ -68,9 +71,6 @@ from sb3_guider.commands.train import (
     load_preset,
     timesteps_for,
 )
-from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config
-from sb3_guider.common.stages import config_hash, file_digest
-from sb3_guider.evaluation.seeds import TUNING_HELDOUT_SEEDS, TUNING_SEEDS
 
 if TYPE_CHECKING:
     from optuna.storages import BaseStorage

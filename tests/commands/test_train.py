@@ -9,8 +9,8 @@ import torch as th
 
 from guider_envs import paper_curriculum
 from sb3_guider.cli import main
-from sb3_guider.commands.train import joint_steps_after, load_preset, newest_checkpoint, timesteps_for
 from sb3_guider.common.callbacks import read_curve
+from sb3_guider.experiments.training import joint_steps_after, load_preset, newest_checkpoint, timesteps_for
 from sb3_guider.guidance import PGMConfig, PolicyGuidanceModel
 
 PRESETS = Path(__file__).resolve().parents[2] / "zoo_configs" / "train"
@@ -91,7 +91,7 @@ def _tiny_pgm(path):
 
 @pytest.mark.parametrize("algo", ["iqn", "ieqn"])
 def test_train_with_guidance_stores_the_pgm_and_resumes(tmp_path, preset, capsys, algo):
-    from sb3_guider.commands.train import algorithm_class
+    from sb3_guider.experiments.training import algorithm_class
 
     pgm = _tiny_pgm(tmp_path / "pgm.pt")
     out = tmp_path / "guided"
@@ -151,7 +151,7 @@ def test_bad_presets_and_paths_exit_2_before_training(tmp_path, capsys, text, ex
 
 
 def test_train_runs_on_the_requested_threads_and_gives_the_caller_its_setting_back(tmp_path, preset, capsys, monkeypatch):
-    from sb3_guider.commands import train
+    from sb3_guider.experiments import training as train
 
     seen = []
     real = train._run_resolved
@@ -237,7 +237,7 @@ def test_train_shows_a_bar_and_a_short_run_still_writes_tensorboard_scalars(tmp_
 
 def test_a_resumed_run_counts_the_episodes_of_an_uninterrupted_one(tmp_path, preset, capsys, monkeypatch):
     from sb3_guider import MultiRobotVecEnv
-    from sb3_guider.commands import train
+    from sb3_guider.experiments import training as train
 
     # Episodes of 2 steps (the cap; nobody arrives 30 m away in 2 steps): every world ends all its robots' episodes
     # every second VecEnv step whatever the actions, so the counts do not depend on what the policy does.
@@ -320,3 +320,14 @@ def test_bad_training_time_guidance_options_exit_2(tmp_path, preset, capsys, ext
     pgm = str(_tiny_pgm(tmp_path / "pgm.pt"))  # no safety head
     code, err = _train(tmp_path / "run", preset, capsys, "--timesteps", "105", *[pgm if a == "PGM" else a for a in extra])
     assert code == 2 and message in err
+
+
+def test_training_runs_from_python_with_typed_settings(tmp_path, preset):
+    from sb3_guider.experiments.training import TrainSettings, run_train
+
+    settings = TrainSettings(out=str(tmp_path / "run"), env="terrestrial", config=str(preset), timesteps=105,
+                             stage_steps=60, checkpoint_every=105, progress=False)  # fmt: skip
+    summary = run_train(settings)
+    assert summary["num_timesteps"] == 105 and (tmp_path / "run" / "final_model.zip").is_file()
+    with pytest.raises(ValueError, match="--threads must be >= 1"):
+        run_train(TrainSettings(out=str(tmp_path / "bad"), config=str(preset), timesteps=105, threads=0))
