@@ -62,8 +62,8 @@ def test_shipped_names_work_from_any_folder(tmp_path, monkeypatch):
         load_protocol("nope")
     (tmp_path / "mine.yml").write_text((config_root() / "eval" / "quick.yml").read_text())
     assert load_protocol("mine.yml").name  # an explicit file still wins
-    from sb3_guider.commands.tune import load_tune_preset
     from sb3_guider.experiments.training import load_preset
+    from sb3_guider.experiments.tuning import load_tune_preset
 
     assert load_preset("quick", "iqn") == load_preset(config_root() / "train" / "quick.yml", "iqn")
     assert load_tune_preset("quick").n_timesteps == load_tune_preset(config_root() / "tune" / "quick.yml").n_timesteps

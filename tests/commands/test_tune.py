@@ -12,7 +12,10 @@ import yaml
 from optuna.trial import TrialState
 
 from sb3_guider.cli import main
-from sb3_guider.commands.tune import (
+from sb3_guider.evaluation import protocol_from_dict
+from sb3_guider.evaluation.metrics import paper_fitness
+from sb3_guider.evaluation.seeds import ALL_SEED_RANGES, TUNING_HELDOUT_SEEDS, TUNING_SEEDS
+from sb3_guider.experiments.tuning import (
     TrialSeededSampler,
     claim_trial,
     default_params,
@@ -22,9 +25,6 @@ from sb3_guider.commands.tune import (
     open_storage,
     score_episodes,
 )
-from sb3_guider.evaluation import protocol_from_dict
-from sb3_guider.evaluation.metrics import paper_fitness
-from sb3_guider.evaluation.seeds import ALL_SEED_RANGES, TUNING_HELDOUT_SEEDS, TUNING_SEEDS
 from sb3_guider.guidance import PGMConfig, PolicyGuidanceModel
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -341,7 +341,7 @@ def _dead_pid():
 
 
 def test_a_plain_rerun_after_a_kill_fails_the_dead_trial_reruns_its_parameters_and_finishes(tmp_path, capsys, pgm):
-    from sb3_guider.commands.tune import WORKER_ATTR, worker_alive
+    from sb3_guider.experiments.tuning import WORKER_ATTR, worker_alive
 
     preset, out = write_preset(tmp_path, n_trials=2), tmp_path / "study"
     code, summary = tune(capsys, preset, pgm, out, "--n-trials", "0")  # the study and its tickets, nothing run
@@ -375,7 +375,7 @@ def test_a_trial_of_a_live_process_stays_running_and_the_hint_names_fail_running
 
 
 def test_only_trials_of_gone_processes_of_this_machine_and_pid_namespace_are_failed_and_enqueued_again():
-    from sb3_guider.commands.tune import WORKER_ATTR, WORKER_PIDNS_ATTR, fail_dead_running, this_worker
+    from sb3_guider.experiments.tuning import WORKER_ATTR, WORKER_PIDNS_ATTR, fail_dead_running, this_worker
 
     study = optuna.create_study()
     issue_tickets(study, 4, {"x": 0.25})

@@ -1,6 +1,6 @@
 # A laptop-sized study to try `guider tune` (a trial takes well under a minute on one core; 4 trials).
 #   guider tune --config zoo_configs/tune/quick.yml --pgm results/distill/pgm.pt --out results/tune/quick
-# Keys: sb3_guider/commands/tune.py (unknown keys are an error). Budgets count SLOT steps, as guider train does.
+# Keys: sb3_guider/experiments/tuning.py (unknown keys are an error). Budgets count SLOT steps, as guider train does.
 description: smoke study of the guidance settings (tiny budget; the numbers mean nothing)
 env: maritime
 train_config: ../train/quick.yml   # IQN hyperparameters of every trial (path relative to this file)
