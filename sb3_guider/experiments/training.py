@@ -2,47 +2,9 @@
 Training IQN or IEQN on the paper's curriculum, one VecEnv slot per robot, with checkpoints and resume: what
 ``guider train`` runs; :func:`run_train` with a :class:`TrainSettings` from Python.
 
-Counting: ``timesteps`` and ``checkpoint_every`` are SB3 timesteps, i.e. **slot steps** (each VecEnv step adds
-``n_slots`` of them, padding and finished-robot slots included). The curriculum (``stage_steps``) counts
-**joint world steps** (each VecEnv step adds the number of worlds, ``n_slots // robots``). The command prints the
-conversion; with 21 slots the paper's 3 x 0.5 M joint world steps are 7,625,000 slot steps.
-
-Resume: every checkpoint (``DIR/checkpoints/rl_model_<N>_steps.zip``, SB3's ``CheckpointCallback`` with the replay
-buffer) gets a ``rl_model_clock_<N>_steps.json`` holding the curriculum clock ``venv.joint_steps``, written last, so
-a checkpoint counts as complete only with its JSON and its buffer (only the newest ``keep_buffers`` buffers are
-kept: ~300 MB each at the reference buffer size). Rerunning the same command (a larger ``timesteps`` to go on)
-loads the newest complete checkpoint and its buffer, restores the clock and continues with
-``learn(remaining, reset_num_timesteps=False)``. The clock JSON also holds the learning curve's state (its
-cumulative counts and the episodes since its last row), so ``curve.csv`` goes on with the counts of an
-uninterrupted run, its rows at the same steps. A newest checkpoint that does not load (cut short) is skipped, with a
-warning, for the one before it.
-
-What a resume keeps: the online and target networks, Adam's moments, the update count, ``num_timesteps`` (and with
-it the epsilon and learning-rate schedules, given the same ``timesteps``), the replay buffer and the curriculum
-clock. A resumed run is nevertheless **not bit-identical** to an uninterrupted one (measured: 2,100 slot steps of the
-tests' tiny preset resumed at 840 ended 7e-3 apart at most, after 95 updates instead of 96; the issue saw 4e-2 on a
-longer run), because of what an SB3 checkpoint does not hold:
-
-1. the checkpoint's own VecEnv step: ``CheckpointCallback`` saves from ``callback.on_step()``, after
-   ``num_timesteps`` counted the step and before SB3 stores its transitions, so those ``n_slots`` transitions are
-   in neither the saved buffer nor the resumed run, nor is the update round that follows the step (when the step
-   ends a ``train_freq`` cycle: 95 updates instead of 96 above);
-2. the random streams: loading calls ``set_random_seed(seed)`` (SB3's ``_setup_model``), which restarts Python's,
-   numpy's and torch's generators, the action space's and the VecEnv's from the run's seed, so the resumed run draws
-   the epsilon-greedy choices, replay batches and quantile fractions of the run's start again instead of going on;
-3. the worlds: the episodes in flight are not saved; the worlds are rebuilt at the restored stage from the seed's
-   scenario stream, and the n-step queues pending at the checkpoint are written as truncated (the VecEnv was reset);
-4. ``learner_process``: the learner's generators are seeded from the seed and ``num_timesteps`` at each start;
-5. ``guidance``: PGMGuidance's per-slot windows of recent uncertainties (its percentile trigger) start empty.
-
-Making it bit-identical would need the whole world state, every generator and the callbacks' state in the
-checkpoint, and a checkpoint taken after the step's transitions are stored (not SB3's ``CheckpointCallback``).
-
-``DIR/run.json`` records the run's configuration, and resuming with a different one is refused.
-
-Presets (``config``, ``zoo_configs/train/*.yml``): a flat YAML mapping of the algorithm's constructor arguments,
-plus the run keys ``n_timesteps``, ``n_slots`` and ``stage_steps`` (command-line flags override them). Unknown keys
-are an error before anything is built.
+How the budget is counted (``timesteps`` are slot steps, ``stage_steps`` joint world steps), what a resume keeps and
+why it is not bit-identical, ``run.json`` and the presets: the docstring of :mod:`sb3_guider.commands.train` (the
+command's ``--help``).
 """
 
 from __future__ import annotations
