@@ -50,9 +50,9 @@ def test_no_code_reads_configs_next_to_the_checkout():
 
 
 def test_shipped_names_work_from_any_folder(tmp_path, monkeypatch):
-    from sb3_guider.commands.reproduce import load_reproduce_preset
     from sb3_guider.common.resources import config_root
     from sb3_guider.evaluation import load_protocol
+    from sb3_guider.experiments.reproduction import load_reproduce_preset
 
     monkeypatch.chdir(tmp_path)
     assert load_protocol("maritime").name == "maritime"

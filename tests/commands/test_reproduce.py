@@ -8,8 +8,8 @@ import torch as th
 import yaml
 
 from sb3_guider.cli import main
-from sb3_guider.commands.reproduce import load_reproduce_preset, plan
 from sb3_guider.experiments.records import collect_run, restore_run
+from sb3_guider.experiments.reproduction import load_reproduce_preset, plan
 
 TINY_TRAIN = "buffer_size: 5000\nlearning_starts: 100\ntarget_update_interval: 200\ntrain_freq: 20\n"
 # one condition of the quick protocol's seeds, short episodes
@@ -217,7 +217,7 @@ def test_shipped_presets_load_and_unknown_names_are_listed():
 
 
 def test_the_report_leaves_out_training_runs_that_have_not_finished(tmp_path):
-    from sb3_guider.commands.reproduce import write_reproduce_report
+    from sb3_guider.experiments.reproduction import write_reproduce_report
 
     header = "num_timesteps,joint_steps,stage,episodes,successes,collisions,mean_reward,success_rate,collision_rate\n"
     for seed, successes, finished in ((0, 90, True), (1, 5, False)):  # seed 1 is still in its first stage

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import pytest
 
-from sb3_guider.commands.reproduce import load_reproduce_preset, plan
 from sb3_guider.evaluation import MethodSpec
+from sb3_guider.experiments.reproduction import load_reproduce_preset, plan
 
 PAPER = Path(__file__).resolve().parents[2] / "reports" / "paper"
 #: (label, training seed) of the methods replayed on each world.
