@@ -10,14 +10,14 @@ Everything issue 3 asks to be measured, on one torch thread unless ``--threads``
   ``gemm_floor_ms`` is the time of the matrix products alone of one IQN step (online and target forward, backward),
   each product timed here on random tensors of its shape: no implementation of this network on this CPU in float32
   can do a step faster. ``IQN_autograd`` is the same IQN with ``explicit_backward=False`` (the update through
-  autograd instead of :mod:`sb3_guider.iqn.explicit_backward`), ``IQN_compiled`` with ``compile_update=True``
+  autograd instead of :mod:`sb3_guider.iqn.fast.explicit_backward`), ``IQN_compiled`` with ``compile_update=True``
   (the whole gradient step through ``torch.compile``; compiled before the timing). The reference (Lin et al.'s
   ``Agent.train()``) is *documented* at 4.40 ms at batch 32 on one thread of this machine
   (``shared/docs/reference_lin_stack.md`` §8c), measured on another hour; ``reference_replica`` is that update
   rebuilt from its description (``benchmarks/reference_update.py``: the same network and loss as IQN's, tested,
   with the reference's deque replay, list-to-tensor conversion, autograd and ``th.optim.Adam``), timed in the
   same windows as the others, one ``Agent.train()`` call per step. ``train()`` with ``compile_update``
-  draws the batches of a round at once (``IQN._compiled_steps``), which one step per call cannot:
+  draws the batches of a round at once (``FastUpdates._compiled_steps``), which one step per call cannot:
   ``grad_step_one_per_call_ms`` times ``train(gradient_steps=1)`` calls at batch 32 (what a run with one update per
   round sees, and what one ``Agent.train()`` call of the reference is), and ``pure_update_ms`` the compiled update
   alone on one pre-built batch, called back to back (the reference's documented "pure update on pre-built

@@ -191,13 +191,14 @@ class IEQN(IQN):
             device=device,
             _init_setup_model=False,
         )
-        # IQN's Huber threshold and target mode have no meaning here
-        del self.huber_kappa, self.target_mode
         self.quantile_loss_weight = float(quantile_loss_weight)
         self.quantile_loss_trains_expectiles = bool(quantile_loss_trains_expectiles)
 
         if _init_setup_model:
             self._setup_model()
+
+    def _set_loss_parameters(self, huber_kappa: float, target_mode: str) -> None:
+        """None of IQN's: IEQN's losses (:meth:`compute_losses`) have no Huber threshold, its target no target mode."""
 
     def target_quantiles(
         self,
@@ -257,7 +258,8 @@ class IEQN(IQN):
         return loss_e, loss_q
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-        if self._delegate_train(gradient_steps, batch_size):
+        # The learner process, if asked for (sb3_guider.iqn.fast: the explicit backward covers no IEQN network)
+        if self._train_fast(gradient_steps, batch_size):
             return
         # Switch to train mode (this affects batch norm / dropout)
         self.policy.set_training_mode(True)

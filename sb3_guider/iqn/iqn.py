@@ -15,87 +15,42 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import (
-    GymEnv,
-    MaybeCallback,
-    Schedule,
-    TrainFreq,
-    TrainFrequencyUnit,
-)
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update, safe_mean
 
-from sb3_guider.common.buffers import is_multi_robot_n_step, multi_robot_n_step_buffer, sample_batches
+from sb3_guider.common.buffers import is_multi_robot_n_step, multi_robot_n_step_buffer
 from sb3_guider.common.risk import RiskAdapter
-from sb3_guider.iqn.explicit_backward import (
-    AdamState,
-    ExplicitBackward,
-    UpdateSettings,
-    adam_state_for,
-    explicit_backward_for,
-)
-from sb3_guider.iqn.learner_process import LearnerProcess
+from sb3_guider.iqn.fast import FastUpdates
 from sb3_guider.iqn.policies import (
     CnnPolicy,
     ImplicitQuantileNetwork,
     IQNPolicy,
-    LayerWatch,
     MlpPolicy,
     MultiInputPolicy,
     MultiRobotPolicy,
 )
-from sb3_guider.iqn.utils import quantile_huber_loss, td_targets
+from sb3_guider.iqn.utils import (
+    check_positive_int,
+    has_pgm_guidance,
+    quantile_huber_loss,
+    refuse_joint_env,
+    td_targets,
+    transitions_of,
+)
 
 SelfIQN = TypeVar("SelfIQN", bound="IQN")
 
 TARGET_MODES = ("per_tau_max", "greedy")
-#: With ``compile_update``, the batches of a round are sampled up to this many transitions at a time (see
-#: ``IQN._compiled_steps``): 16,384 rows of the Maritime observation are 5 MB with the next observations.
-_ROWS_PER_DRAW = 16_384
 
 
-def _has_pgm_guidance(callback: Any) -> bool:
-    """Whether ``callback`` (a callback, a list of them or a CallbackList) holds a PGMGuidance."""
-    if isinstance(callback, (list, tuple)):
-        return any(_has_pgm_guidance(c) for c in callback)
-    inner = getattr(callback, "callbacks", None)
-    if isinstance(inner, list):
-        return any(_has_pgm_guidance(c) for c in inner)
-    return type(callback).__name__ == "PGMGuidance"  # by name: the guidance package imports this module
-
-
-def _refuse_joint_env(algorithm: str, env: Any) -> None:
-    """
-    A guider env id or a joint env (one ``MultiDiscrete`` action per robot) is not what the algorithm learns on:
-    say what to build instead of SB3's action-space assertion.
-    """
-    from gymnasium import spaces
-
-    if isinstance(env, str):
-        from guider_envs.registration import ENV_IDS
-
-        if env.split(":")[-1] not in ENV_IDS:
-            return
-        what, env_id = f"{env!r} (gym.make)", env.split(":")[-1]
-    elif isinstance(getattr(env, "action_space", None), spaces.MultiDiscrete):
-        what, env_id = f"a {type(env).__name__} with action space {env.action_space}", "guider/Maritime-v0"
-    else:
-        return
-    raise ValueError(
-        f"{algorithm} learns on one VecEnv slot per robot, but {what} is one joint env with a MultiDiscrete action "
-        f"(one action per robot): pass sb3_guider.make_multi_robot_vec_env({env_id!r}) or a MultiRobotVecEnv instead"
-    )
-
-
-def _check_positive_int(name: str, value: Any) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-
-
-class IQN(OffPolicyAlgorithm):
+class IQN(FastUpdates, OffPolicyAlgorithm):
     """
     Implicit Quantile Networks (IQN) with CVaR acting.
     Paper: https://arxiv.org/abs/1806.06923 ; defaults follow Lin et al.'s multi-robot navigation code
     (RobustFieldAutonomyLab/Multi_Robot_Distributional_RL_Navigation), the base of GUIDER.
+
+    ``train()`` below is the plain update through autograd; the speed-ups (explicit backward, on by default, compiled
+    update, learner process) do the same update in less time, behind :class:`~sb3_guider.iqn.fast.FastUpdates`.
 
     Training is risk-neutral (``τ ~ U(0, 1)``); the CVaR level only enters at acting time, through the policy's
     ``alpha`` (scalar or one per slot, see :meth:`IQNPolicy.set_alpha`) or a ``risk_adapter``.
@@ -141,18 +96,14 @@ class IQN(OffPolicyAlgorithm):
         at acting time (collection and ``predict``); its per-slot state is reset when a slot's episode starts
     :param log_uncertainty: Log ``rollout/uncertainty_mean`` (GUIDER's ``U(s)``, one extra forward pass per step)
     :param learner_process: Run the gradient updates in a second process, overlapped with acting and the simulator
-        (uses two cores; acting then uses parameters one update round old). See
-        :mod:`sb3_guider.iqn.learner_process`.
-    :param explicit_backward: Compute the update's forward and backward passes with the hand-written backward of
-        :mod:`sb3_guider.iqn.explicit_backward` (the same gradients as autograd, in less time: ``docs/performance.md``)
-        where the network is one it covers (the default networks of ``MlpPolicy`` and ``MultiRobotPolicy``);
-        other networks, and ``False``, train through autograd.
-    :param compile_update: With ``explicit_backward``, compile the whole gradient step with ``torch.compile``: TD
-        targets, loss and gradient, gradient clipping and the Adam step in one pass, on the optimizer's own state
-        (with an optimizer other than plain ``th.optim.Adam`` over the online network, the forward and backward
-        passes only, then ``optimizer.step()``). Needs a C++ compiler; a few seconds of compiling at the first update
-        of each process, then a faster update, equal to the eager one up to float rounding; falls back to eager with
-        a warning if compiling fails. The compiled step does not write the gradients into ``.grad``.
+        (uses two cores; acting then uses parameters one update round old): :mod:`sb3_guider.iqn.fast.learner_process`
+    :param explicit_backward: Train the networks it covers (the default ones of ``MlpPolicy`` and ``MultiRobotPolicy``)
+        with the hand-written backward of :mod:`sb3_guider.iqn.fast.explicit_backward`: the same gradients as
+        autograd, in less time (``docs/performance.md``); other networks, and ``False``, train through autograd
+    :param compile_update: With ``explicit_backward``, compile the whole gradient step with ``torch.compile`` (TD
+        targets, loss and gradient, clipping, Adam on the optimizer's own state; with an optimizer other than plain
+        Adam, the passes only). Needs a C++ compiler, compiles for a few seconds at the first update of each process,
+        then equals the eager update up to float rounding; falls back to eager with a warning if compiling fails
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
@@ -215,18 +166,17 @@ class IQN(OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        _check_positive_int("n_tau_train", n_tau_train)
-        _check_positive_int("n_tau_target", n_tau_target)
-        _check_positive_int("n_tau_act", n_tau_act)
-        _check_positive_int("target_update_interval", target_update_interval)
+        for name, value in (("n_tau_train", n_tau_train), ("n_tau_target", n_tau_target), ("n_tau_act", n_tau_act)):
+            check_positive_int(name, value)
+        check_positive_int("target_update_interval", target_update_interval)
         if target_mode not in TARGET_MODES:
             raise ValueError(f"target_mode must be one of {TARGET_MODES}, got {target_mode!r}")
         if not huber_kappa > 0:
             raise ValueError(f"huber_kappa must be > 0, got {huber_kappa!r}")
         if risk_adapter is not None and not isinstance(risk_adapter, RiskAdapter):
             raise ValueError(f"risk_adapter must implement reset(slot_mask) and alpha(observations), got {risk_adapter!r}")
-        train_freq_transitions = _transitions_of(train_freq)
-        _refuse_joint_env(type(self).__name__, env)
+        train_freq_transitions = transitions_of(train_freq)
+        refuse_joint_env(type(self).__name__, env)
 
         super().__init__(
             policy,
@@ -270,12 +220,11 @@ class IQN(OffPolicyAlgorithm):
         self.n_tau_train = n_tau_train
         self.n_tau_target = n_tau_target
         self.n_tau_act = n_tau_act
-        self.huber_kappa = huber_kappa
-        self.target_mode = target_mode
+        self._set_loss_parameters(huber_kappa, target_mode)
         self.risk_adapter = risk_adapter
         self.log_uncertainty = log_uncertainty
+        # How to run the update, not what it computes (sb3_guider.iqn.fast)
         self.learner_process = learner_process
-        self._learner: LearnerProcess | None = None
         self.explicit_backward = explicit_backward
         self.compile_update = compile_update
         # train_freq in transitions (None: SB3 semantics) and the user's gradient_steps, converted in _setup_model()
@@ -292,6 +241,11 @@ class IQN(OffPolicyAlgorithm):
 
         if _init_setup_model:
             self._setup_model()
+
+    def _set_loss_parameters(self, huber_kappa: float, target_mode: str) -> None:
+        """The settings of IQN's loss and TD targets (a subclass with a loss of its own sets its own instead)."""
+        self.huber_kappa = huber_kappa
+        self.target_mode = target_mode
 
     def _setup_model(self) -> None:
         # n-step returns with the multi-robot buffers: their n-step counterparts (SB3 only upgrades its default buffer)
@@ -344,10 +298,7 @@ class IQN(OffPolicyAlgorithm):
         self._n_calls += 1
         # Account for multiple environments: each call to step() corresponds to n_envs transitions
         if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
-            if self._learner is not None:  # the learner process owns the target network: before its next round
-                self._learner.target_updates += 1
-            else:
-                self._update_target_network()
+            self._update_target_network()
 
         self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
@@ -357,25 +308,17 @@ class IQN(OffPolicyAlgorithm):
         # Copy running stats, see https://github.com/DLR-RM/stable-baselines3/issues/996
         polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
 
-    def _delegate_train(self, gradient_steps: int, batch_size: int) -> bool:
-        """With ``learner_process``: hand the round to the learner process (started on first use); whether it did."""
-        if not self.learner_process:
-            return False
-        if self._learner is None:
-            self._learner = LearnerProcess(self, n_threads=th.get_num_threads())
-        self._learner.update(self, gradient_steps, batch_size)
-        return True
-
-    def _stop_learner(self) -> None:
-        """Bring the learner process's state back and stop it (nothing to do without one)."""
-        learner, self._learner = self._learner, None
-        if learner is None:
-            return
-        try:
-            if not learner.failed:
-                learner.sync(self)
-        finally:
-            learner.close()
+    def _target_fractions(self, batch_size: int) -> th.Tensor:
+        """
+        Fresh fractions ``τ'_j ~ U(0, 1)`` of the target network per sample: ``n_tau_target`` for the values, then with
+        ``target_mode="greedy"`` ``n_tau_act`` more that pick ``a*`` (one pass of the target network for both), in
+        one ``th.rand`` call, block after block: shape ``(batch_size, n_tau_target [+ n_tau_act])``.
+        """
+        widths = [self.n_tau_target, *([self.n_tau_act] if self.target_mode == "greedy" else [])]
+        draws = th.rand(1, batch_size * sum(widths), device=self.device)
+        blocks = draws.split([batch_size * width for width in widths], dim=1)
+        blocks = [block.reshape(batch_size, width) for block, width in zip(blocks, widths, strict=True)]
+        return blocks[0] if len(blocks) == 1 else th.cat(blocks, dim=1)
 
     def target_quantiles(
         self,
@@ -385,7 +328,9 @@ class IQN(OffPolicyAlgorithm):
         discounts: th.Tensor | float,
     ) -> th.Tensor:
         """
-        TD targets ``y_j`` at ``n_tau_target`` fresh fractions ``τ'_j ~ U(0, 1)`` (no gradient), following ``target_mode``.
+        TD targets ``y_j`` at ``n_tau_target`` fresh fractions ``τ'_j ~ U(0, 1)`` (no gradient), following
+        ``target_mode`` (:func:`~sb3_guider.iqn.utils.td_targets`: the max over actions for every ``τ'_j``, or the
+        action ``a*`` greedy for the mean over ``n_tau_act`` more fractions).
 
         :param next_observations: Next observations, batch of ``batch_size``
         :param rewards: Rewards, shape ``(batch_size, 1)``
@@ -394,133 +339,65 @@ class IQN(OffPolicyAlgorithm):
         :return: Targets, shape ``(batch_size, n_tau_target)``
         """
         with th.no_grad():
-            all_taus = self._target_taus(rewards.shape[0])
-            passes = self._explicit_passes()
-            if passes is not None:
-                next_quantiles = passes[1].quantiles(next_observations, all_taus)  # (batch_size, n_all_tau, n_actions)
-            else:
-                next_quantiles = self.quantile_net_target(next_observations, all_taus)
+            target_taus = self._target_fractions(rewards.shape[0])  # (batch_size, n_tau_target [+ n_tau_act])
+            next_quantiles = self.quantile_net_target(next_observations, target_taus)  # (batch_size, n, n_actions)
             return td_targets(next_quantiles, rewards, dones, discounts, self.n_tau_target, self.target_mode)
 
-    def _target_taus(self, batch_size: int) -> th.Tensor:
-        """Fresh target fractions: ``n_tau_target`` for the values, then (``"greedy"``) ``n_tau_act`` that pick ``a*``."""
-        return self._joined_target(self._fraction_blocks(1, batch_size, self._target_widths()))
-
-    def _target_widths(self) -> list[int]:
-        return [self.n_tau_target, *([self.n_tau_act] if self.target_mode == "greedy" else [])]
-
-    @staticmethod
-    def _joined_target(blocks: list[th.Tensor]) -> th.Tensor:
-        """The target fractions of each sample side by side: the values' ones, then the greedy ones (one pass of the
-        target network for both)."""
-        return blocks[0] if len(blocks) == 1 else th.cat(blocks, dim=1)
-
-    def _fraction_blocks(self, n_steps: int, batch_size: int, widths: list[int]) -> list[th.Tensor]:
-        """
-        Fresh fractions for ``n_steps`` steps, ``widths[k]`` per sample in block ``k``, drawn in one call that fills
-        them in the order of one step at a time, block after block (on the CPU generator, the same numbers as one
-        ``th.rand(batch_size, width)`` per block and step): ``(n_steps * batch_size, widths[k])`` each, views for one
-        step, copies for more.
-        """
-        draws = th.rand(n_steps, batch_size * sum(widths), device=self.device)  # each row: one step's draws
-        blocks = draws.split([batch_size * width for width in widths], dim=1)
-        return [block.reshape(n_steps * batch_size, width) for block, width in zip(blocks, widths, strict=True)]
-
-    def _update_settings(self) -> UpdateSettings:
-        return UpdateSettings(self.huber_kappa, self.n_tau_target, self.target_mode, self.max_grad_norm)
-
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-        if self._delegate_train(gradient_steps, batch_size):
+        # The speed-ups (sb3_guider.iqn.fast) take the round where one applies, by default the explicit backward of the
+        # default networks: the same update as below, in less time
+        if self._train_fast(gradient_steps, batch_size):
             return
         # Switch to train mode (this affects batch norm / dropout)
         self.policy.set_training_mode(True)
         # Update learning rate according to schedule
         self._update_learning_rate(self.policy.optimizer)
 
-        passes = self._explicit_passes(check_layers=True)
-        adam = self._compiled_update_state(passes)
-        settings = self._update_settings()
-        if passes is not None and adam is not None:  # each step in one compiled pass
-            losses = self._compiled_steps(passes, adam, settings, gradient_steps, batch_size)
-        else:
-            losses = [self._step(passes, batch_size) for _ in range(gradient_steps)]
+        losses = []
+        for _ in range(gradient_steps):
+            # Sample replay buffer
+            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            # For n-step replay, discount factor is gamma**n_steps (when no early termination)
+            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+            n_samples = replay_data.rewards.shape[0]
+            target_quantiles = self.target_quantiles(
+                replay_data.next_observations, replay_data.rewards, replay_data.dones, discounts
+            )  # (batch_size, n_tau_target)
+
+            # Risk-neutral fractions τ_i ~ U(0, 1) of the online network, n_tau_train per sample, also passed to the loss
+            taus = th.rand(n_samples, self.n_tau_train, device=self.device)  # (batch_size, n_tau_train)
+            current_quantiles = self.quantile_net(replay_data.observations, taus)  # (batch_size, n_tau_train, n_actions)
+            # The quantiles of the actions taken, (batch_size, n_tau_train)
+            actions = replay_data.actions.long().view(-1, 1, 1).expand(n_samples, self.n_tau_train, 1)
+            current_quantiles = current_quantiles.gather(dim=2, index=actions).squeeze(dim=2)
+
+            # Sum over the online fractions, mean over the target fractions and the batch
+            loss = quantile_huber_loss(current_quantiles, target_quantiles, taus, kappa=self.huber_kappa)
+            losses.append(loss.item())
+
+            # Optimize the policy
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            # Clip gradient norm
+            if self.max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
 
         # Increase update counter
         self._n_updates += gradient_steps
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        loss = sum(losses) / len(losses) if losses else float("nan")  # (np.mean of a short list: ~30 us in a round)
-        self.logger.record("train/loss", loss)
-        self.logger.record("train/quantile_loss", loss)
+        loss_mean = sum(losses) / len(losses) if losses else float("nan")  # (np.mean of a short list: ~30 us in a round)
+        self.logger.record("train/loss", loss_mean)
+        self.logger.record("train/quantile_loss", loss_mean)
 
-    def _compiled_steps(
-        self,
-        passes: tuple[ExplicitBackward, ExplicitBackward],
-        adam: AdamState,
-        settings: UpdateSettings,
-        gradient_steps: int,
-        batch_size: int,
-    ) -> list[float]:
-        """
-        A round of ``gradient_steps`` through the compiled update (:meth:`ExplicitBackward.update`), the batches and
-        fractions of up to ``_ROWS_PER_DRAW`` samples drawn at once (:func:`sample_batches`, :meth:`_step_fractions`:
-        the same draws, in the same order, as one step at a time), so that nothing runs between two compiled steps
-        but the next call; returns the losses.
-        """
-        losses: list[float] = []
-        steps_per_draw = max(1, _ROWS_PER_DRAW // batch_size)
-        for first in range(0, gradient_steps, steps_per_draw):
-            n_steps = min(steps_per_draw, gradient_steps - first)
-            replay_data = sample_batches(self.replay_buffer, batch_size, n_steps, env=self._vec_normalize_env)  # type: ignore[arg-type]
-            # For n-step replay, discount factor is gamma**n_steps (when no early termination)
-            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-            target_taus, taus = self._step_fractions(n_steps, batch_size)
-            losses += passes[0].update(
-                replay_data.observations, replay_data.actions, taus, passes[1], replay_data.next_observations,
-                target_taus, replay_data.rewards, replay_data.dones, discounts, settings, adam, n_steps=n_steps,
-            ).tolist()  # fmt: skip
-        return losses
-
-    def _step_fractions(self, n_steps: int, batch_size: int) -> tuple[th.Tensor, th.Tensor]:
-        """
-        The target fractions (:meth:`_target_taus`) and then the online fractions of each of ``n_steps`` steps, in one
-        draw (:meth:`_fraction_blocks`): ``(n_steps * batch_size, n_target)`` and ``(n_steps * batch_size,
-        n_tau_train)``.
-        """
-        *target, online = self._fraction_blocks(n_steps, batch_size, [*self._target_widths(), self.n_tau_train])
-        return self._joined_target(target), online
-
-    def _step(self, passes: tuple[ExplicitBackward, ExplicitBackward] | None, batch_size: int) -> float:
-        """One gradient step in parts (the explicit passes or autograd, then ``optimizer.step()``); returns the loss."""
-        # Sample replay buffer
-        replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-        # For n-step replay, discount factor is gamma**n_steps (when no early termination)
-        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-        n_samples = replay_data.rewards.shape[0]
-        target_quantiles = self.target_quantiles(
-            replay_data.next_observations, replay_data.rewards, replay_data.dones, discounts
-        )
-
-        # Risk-neutral fractions of the online network, also passed to the loss
-        taus = th.rand(n_samples, self.n_tau_train, device=self.device)  # (batch_size, n_tau_train)
-        if passes is not None:  # the loss, and its gradient written into the parameters' .grad
-            loss = passes[0].loss_and_gradients(
-                replay_data.observations, replay_data.actions, taus, target_quantiles, self.huber_kappa
-            )
-        else:
-            current_quantiles = self.quantile_net(replay_data.observations, taus)  # (batch_size, n_tau_train, n_actions)
-            actions = replay_data.actions.long().view(-1, 1, 1).expand(n_samples, self.n_tau_train, 1)
-            current_quantiles = current_quantiles.gather(dim=2, index=actions).squeeze(dim=2)  # (batch_size, n_tau_train)
-
-            # Sum over the online fractions, mean over the target fractions and the batch
-            loss = quantile_huber_loss(current_quantiles, target_quantiles, taus, kappa=self.huber_kappa)
-            self.policy.optimizer.zero_grad()
-            loss.backward()
-        # Clip gradient norm
-        if self.max_grad_norm is not None:
-            th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
-        self.policy.optimizer.step()
-        return loss.item()
+    def _optimized_parameters(self) -> list[th.nn.Parameter]:
+        """The optimizer's parameters: the online network only (the target's have no gradient to clip), cached."""
+        optimizer = self.policy.optimizer
+        if getattr(self, "_clip_owner", None) is not optimizer:  # a new optimizer (load, a new policy): a new list
+            self._clip_params = [p for group in optimizer.param_groups for p in group["params"]]
+            self._clip_owner = optimizer
+        return self._clip_params
 
     def predict(
         self,
@@ -629,25 +506,16 @@ class IQN(OffPolicyAlgorithm):
         SB3's ``learn``; a run guided by a :class:`~sb3_guider.guidance.PGMGuidance` callback is logged to
         TensorBoard as ``PGM-IQN_<n>`` unless ``tb_log_name`` is given (plain runs stay ``IQN_<n>``).
         """
-        if tb_log_name == "IQN" and _has_pgm_guidance(callback):
+        if tb_log_name == "IQN" and has_pgm_guidance(callback):
             tb_log_name = "PGM-IQN"
-        try:
-            super().learn(
-                total_timesteps=total_timesteps,
-                callback=callback,
-                log_interval=log_interval,
-                tb_log_name=tb_log_name,
-                reset_num_timesteps=reset_num_timesteps,
-                progress_bar=progress_bar,
-            )
-        except BaseException:
-            try:  # keep what the learner process learned, so that the interrupted model can still be saved
-                self._stop_learner()
-            except Exception as error:  # the original exception matters more
-                warnings.warn(f"could not bring the learner process's state back: {error}", stacklevel=2)
-            raise
-        self._stop_learner()
-        return self
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
 
     def save(
         self,
@@ -662,51 +530,9 @@ class IQN(OffPolicyAlgorithm):
         :param exclude: Parameters to exclude in addition to the default ones
         :param include: Parameters to include even if they are excluded by default
         """
-        if self._learner is not None:  # mid-learn (a checkpoint): the learner process has the current state
-            self._learner.sync(self)
         # SB3 rebuilds the policy from policy_kwargs at load time, so the acting level must be recorded there.
         self.policy_kwargs = {**self.policy_kwargs, "alpha": self.policy.alpha}
         super().save(path, exclude, include)
-
-    def _explicit_passes(self, check_layers: bool = False) -> tuple[ExplicitBackward, ExplicitBackward] | None:
-        """
-        The online and target networks' :class:`ExplicitBackward`, or None to train through autograd; cached per
-        network object.
-
-        :param check_layers: Also rebuild them if a layer inside a network was replaced (:class:`LayerWatch`;
-            ``train()`` checks once per round)
-        """
-        if not self.explicit_backward:
-            return None
-        networks = (self.quantile_net, self.quantile_net_target)
-        key = (*networks, self.compile_update)
-        cached = getattr(self, "_explicit_cache", None)
-        if cached is not None and cached[0] == key and not (check_layers and cached[1].changed()):
-            return cached[2]
-        online = explicit_backward_for(networks[0], compile=self.compile_update)
-        target = explicit_backward_for(networks[1], compile=self.compile_update)
-        passes = (online, target) if isinstance(online, ExplicitBackward) and isinstance(target, ExplicitBackward) else None
-        self._explicit_cache = (key, LayerWatch(networks), passes)
-        return passes
-
-    def _compiled_update_state(self, passes: tuple[ExplicitBackward, ExplicitBackward] | None) -> AdamState | None:
-        """
-        With ``compile_update``, the optimizer's state for :meth:`ExplicitBackward.update` (the whole step compiled),
-        or None where the step runs in parts (no explicit passes, an optimizer other than plain Adam over the online
-        network: :func:`adam_state_for` says why).
-        """
-        if not self.compile_update or passes is None:
-            return None
-        adam = adam_state_for(self.policy.optimizer, passes[0].parameters)
-        return adam if isinstance(adam, AdamState) else None
-
-    def _optimized_parameters(self) -> list[th.nn.Parameter]:
-        """The optimizer's parameters: the online network only (the target's have no gradient to clip), cached."""
-        optimizer = self.policy.optimizer
-        if getattr(self, "_clip_owner", None) is not optimizer:  # a new optimizer (load, a new policy): a new list
-            self._clip_params = [p for group in optimizer.param_groups for p in group["params"]]
-            self._clip_owner = optimizer
-        return self._clip_params
 
     def _excluded_save_params(self) -> list[str]:
         return super()._excluded_save_params() + [  # noqa: RUF005
@@ -715,25 +541,9 @@ class IQN(OffPolicyAlgorithm):
             "ep_collision_buffer",
             "_clip_params",
             "_clip_owner",
-            "_learner",
-            "_explicit_cache",
             "exploration_hook",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]
         return state_dicts, []
-
-
-def _transitions_of(train_freq: int | tuple[int, str] | TrainFreq) -> int | None:
-    """The training period in transitions, or None when ``train_freq`` uses SB3's "step" / "episode" units."""
-    if isinstance(train_freq, TrainFreq):
-        return None
-    if isinstance(train_freq, tuple):
-        if len(train_freq) != 2:
-            raise ValueError(f"train_freq must be an int or a (frequency, unit) tuple, got {train_freq!r}")
-        if train_freq[1] != "transition":
-            return None
-        train_freq = train_freq[0]
-    _check_positive_int("train_freq", train_freq)
-    return int(train_freq)

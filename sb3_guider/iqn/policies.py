@@ -528,7 +528,7 @@ class IQNPolicy(BasePolicy):
     def _acting_values(self, obs: PyTorchObs, taus: th.Tensor) -> th.Tensor:
         """
         ``quantile_net(obs, taus).mean(dim=1)``. Without autograd, through
-        :meth:`~sb3_guider.iqn.explicit_backward.ExplicitBackward.mean_quantiles` where it covers the network: the
+        :meth:`~sb3_guider.iqn.fast.explicit_backward.ExplicitBackward.mean_quantiles` where it covers the network: the
         same values up to rounding, less dispatch and one product fewer (1.26-1.34 vs 1.41-1.53 ms for the K = 32
         fractions of 21 robots here, interleaved). One row of fractions for all samples is embedded once, as the
         module does.
@@ -539,9 +539,9 @@ class IQNPolicy(BasePolicy):
         return passes.mean_quantiles(obs, taus)
 
     def _explicit_forward(self) -> Any:
-        """The :class:`~sb3_guider.iqn.explicit_backward.ExplicitBackward` of ``quantile_net`` or None, cached while
+        """The :class:`~sb3_guider.iqn.fast.explicit_backward.ExplicitBackward` of ``quantile_net`` or None, cached while
         the network and its parameters stay the same objects (checked at every call, see :class:`LayerWatch`)."""
-        from sb3_guider.iqn.explicit_backward import ExplicitBackward, explicit_backward_for  # (imports this module)
+        from sb3_guider.iqn.fast.explicit_backward import ExplicitBackward, explicit_backward_for  # (imports this module)
 
         net = self.quantile_net
         cached = getattr(self, "_explicit_forward_cache", None)

@@ -1,9 +1,13 @@
-"""The quantile Huber loss of IQN with explicit fractions and a Huber threshold ``kappa``."""
+"""IQN's quantile Huber loss (explicit fractions, Huber threshold ``kappa``), its TD targets and argument checks."""
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
 import torch as th
 import torch.nn.functional as F
+from stable_baselines3.common.type_aliases import TrainFreq
 
 
 def quantile_huber_loss(
@@ -87,3 +91,56 @@ def td_targets(
     else:
         next_values = values.max(dim=2).values  # (batch_size, n_tau_target)
     return rewards + (1 - dones) * discounts * next_values
+
+
+def check_positive_int(name: str, value: Any) -> None:
+    """Raise a ValueError naming ``name`` unless ``value`` is a positive integer (a bool is not one)."""
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def transitions_of(train_freq: int | tuple[int, str] | TrainFreq) -> int | None:
+    """The training period in transitions, or None when ``train_freq`` uses SB3's "step" / "episode" units."""
+    if isinstance(train_freq, TrainFreq):
+        return None
+    if isinstance(train_freq, tuple):
+        if len(train_freq) != 2:
+            raise ValueError(f"train_freq must be an int or a (frequency, unit) tuple, got {train_freq!r}")
+        if train_freq[1] != "transition":
+            return None
+        train_freq = train_freq[0]
+    check_positive_int("train_freq", train_freq)
+    return int(train_freq)
+
+
+def refuse_joint_env(algorithm: str, env: Any) -> None:
+    """
+    A guider env id or a joint env (one ``MultiDiscrete`` action per robot) is not what the algorithm learns on:
+    say what to build instead of SB3's action-space assertion.
+    """
+    from gymnasium import spaces
+
+    if isinstance(env, str):
+        from guider_envs.registration import ENV_IDS
+
+        if env.split(":")[-1] not in ENV_IDS:
+            return
+        what, env_id = f"{env!r} (gym.make)", env.split(":")[-1]
+    elif isinstance(getattr(env, "action_space", None), spaces.MultiDiscrete):
+        what, env_id = f"a {type(env).__name__} with action space {env.action_space}", "guider/Maritime-v0"
+    else:
+        return
+    raise ValueError(
+        f"{algorithm} learns on one VecEnv slot per robot, but {what} is one joint env with a MultiDiscrete action "
+        f"(one action per robot): pass sb3_guider.make_multi_robot_vec_env({env_id!r}) or a MultiRobotVecEnv instead"
+    )
+
+
+def has_pgm_guidance(callback: Any) -> bool:
+    """Whether ``callback`` (a callback, a list of them or a CallbackList) holds a PGMGuidance."""
+    if isinstance(callback, (list, tuple)):
+        return any(has_pgm_guidance(c) for c in callback)
+    inner = getattr(callback, "callbacks", None)
+    if isinstance(inner, list):
+        return any(has_pgm_guidance(c) for c in inner)
+    return type(callback).__name__ == "PGMGuidance"  # by name: the guidance package imports this module

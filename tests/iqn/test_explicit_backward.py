@@ -11,8 +11,8 @@ from torch import nn
 from sb3_guider import MultiRobotReplayBuffer
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
-from sb3_guider.iqn import iqn as iqn_module
-from sb3_guider.iqn.explicit_backward import (
+from sb3_guider.iqn.fast import updates as updates_module
+from sb3_guider.iqn.fast.explicit_backward import (
     AdamState,
     ExplicitBackward,
     UpdateSettings,
@@ -23,7 +23,7 @@ from sb3_guider.iqn.explicit_backward import (
     adam_state_for,
     explicit_backward_for,
 )
-from sb3_guider.iqn.learner_process import _FlatParameters
+from sb3_guider.iqn.fast.learner_process import _FlatParameters
 from sb3_guider.iqn.policies import LayerWatch
 from sb3_guider.iqn.utils import quantile_huber_loss
 from tests.iqn.test_iqn import multi_robot_venv
@@ -356,8 +356,8 @@ def test_the_compiled_update_trains_like_the_eager_one(target_mode, n_steps):
 def test_a_round_drawn_in_parts_trains_like_one_drawn_at_once(monkeypatch):
     """The compiled round's batches and fractions are drawn ``_ROWS_PER_DRAW`` rows at a time: 15 steps in 4 parts."""
     models = []
-    for rows_per_draw in (4 * 16, iqn_module._ROWS_PER_DRAW):
-        monkeypatch.setattr(iqn_module, "_ROWS_PER_DRAW", rows_per_draw)
+    for rows_per_draw in (4 * 16, updates_module._ROWS_PER_DRAW):
+        monkeypatch.setattr(updates_module, "_ROWS_PER_DRAW", rows_per_draw)
         model = _fill(_multi_robot_model(compile_update=True, target_mode="greedy", n_tau_act=4, learning_rate=1e-3))
         model.set_logger(Logger(folder=None, output_formats=[]))
         th.manual_seed(3)
@@ -373,7 +373,7 @@ def test_a_round_drawn_in_parts_trains_like_one_drawn_at_once(monkeypatch):
 def test_the_fractions_of_a_round_are_drawn_as_one_step_at_a_time():
     model = _multi_robot_model(target_mode="greedy", n_tau_train=3, n_tau_target=5, n_tau_act=4)
     th.manual_seed(0)
-    expected = [(model._target_taus(6), th.rand(6, 3)) for _ in range(4)]
+    expected = [(model._target_fractions(6), th.rand(6, 3)) for _ in range(4)]
     th.manual_seed(0)
     target_taus, taus = model._step_fractions(4, 6)
     assert target_taus.shape == (24, 9) and taus.shape == (24, 3)

@@ -11,7 +11,7 @@ from stable_baselines3.common.callbacks import CheckpointCallback
 from sb3_guider import MultiRobotReplayBuffer
 from sb3_guider.ieqn import IEQN
 from sb3_guider.iqn import IQN
-from sb3_guider.iqn.learner_process import _FlatParameters, _put, _rows_since, _take, storage_arrays
+from sb3_guider.iqn.fast.learner_process import _FlatParameters, _put, _rows_since, _take, storage_arrays
 from tests.cartpole import assert_learns_cartpole
 
 TINY = dict(torso_arch=[16], net_arch=[16])
@@ -22,8 +22,9 @@ class FailingIQN(IQN):
     """Fails in the learner process (where updates run locally), not in the main process (where they are handed over)."""
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-        if not self._delegate_train(gradient_steps, batch_size):
+        if not self.learner_process:  # the learner's replica (the main process hands its rounds over)
             raise ValueError("boom in the learner")
+        super().train(gradient_steps, batch_size)
 
 
 def _add(buffer: MultiRobotReplayBuffer, start: int, n_slots: int) -> None:

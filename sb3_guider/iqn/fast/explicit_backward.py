@@ -478,7 +478,7 @@ class ExplicitBackward:
         """
         The (weight, bias) of every layer: the parameters themselves (the passes run without autograd, and
         :meth:`update` steps them in place). Listed once: a layer or parameter replaced later makes a new
-        :class:`ExplicitBackward` (``IQN._explicit_passes``), and ``.data`` replaced in place keeps the objects.
+        :class:`ExplicitBackward` (``FastUpdates._explicit_passes``), and ``.data`` replaced in place keeps the objects.
         """
         return self._weights
 

@@ -7,13 +7,15 @@ simulator) and gradient updates; Python's GIL keeps threads from overlapping the
 network, optimizer, replay buffer) and overlaps them with the collection in the main process:
 
 - Every ``train()`` call of the main process sends the next update round (the replay-buffer rows written since the
-  last round, how many target-network updates ``_on_step`` asked for in between, the progress for the learning-rate
+  last round, how many target-network updates ``_on_step`` did in between, the progress for the learning-rate
   schedule), then waits for the *previous* round to finish and copies its online parameters (through shared memory)
   into the policy. Collection then goes on while the learner trains, and the learner finds its next round waiting
   when it finishes one, so neither side waits for the other's bookkeeping.
 - The learner's rounds see the same data as in one process (its buffer gets every row before the round that would
   have sampled it); the one difference is that **acting uses parameters one update round old**.
-- ``save()``, ``learn()``'s end and :meth:`sync` bring the whole state back (online and target networks, optimizer,
+- The main process's own target network is not used while the learner runs (its ``_on_step`` updates it as always,
+  and the learner repeats those updates on its replica, before the next round); ``save()``, ``learn()``'s end and
+  :meth:`sync` bring the whole state back (online and target networks, optimizer,
   update count), so checkpoints and ``model.save`` hold exactly what one process would have.
 
 The learner is a *spawned* process, so (as for SubprocVecEnv) the script that calls ``learn()`` needs the
@@ -118,7 +120,7 @@ class LearnerProcess:
         self._synced: tuple[int, bool] | None = None  # the buffer's (pos, full) the learner has (None: nothing yet)
         self._n_sent = 0  # rounds sent
         self._n_in_flight = 0  # rounds sent and not answered (at most 2)
-        self.target_updates = 0  # target-network updates to do before the next round
+        self._n_calls = model._n_calls  # the replica has the target updates of _on_step's calls up to here
         self.failed = False  # the process failed or exited: its state cannot be brought back
 
         model_bytes = io.BytesIO()
@@ -204,6 +206,13 @@ class LearnerProcess:
         self._synced = (buffer.pos, buffer.full)
         return {"rows": rows, "values": _take(self._arrays, rows), "pos": buffer.pos, "full": buffer.full}
 
+    def _target_updates(self, model: IQN) -> int:
+        """The target-network updates ``model._on_step`` did since the last request: the learner does them next."""
+        period = max(model.target_update_interval // model.n_envs, 1)  # (as IQN._on_step counts)
+        n_updates = model._n_calls // period - self._n_calls // period
+        self._n_calls = model._n_calls
+        return n_updates
+
     def _receive_round(self, model: IQN) -> None:
         """Wait for the oldest round in flight: its log values go to ``model.logger``, its parameters to the policy."""
         values, excluded, n_updates, slot = self._receive("trained", ROUND_TIMEOUT_S)
@@ -227,13 +236,12 @@ class LearnerProcess:
             "slot": self._n_sent % 2,
             "gradient_steps": gradient_steps,
             "batch_size": batch_size,
-            "target_updates": self.target_updates,
+            "target_updates": self._target_updates(model),
             "progress_remaining": model._current_progress_remaining,
             "num_timesteps": model.num_timesteps,
             "buffer": self._buffer_delta(model.replay_buffer),
         }
         self._send("train", request)
-        self.target_updates = 0
         self._n_sent += 1
         self._n_in_flight += 1
         while self._n_in_flight > 1:
@@ -242,8 +250,7 @@ class LearnerProcess:
     def sync(self, model: IQN) -> None:
         """Bring the learner's whole state into ``model``: networks, optimizer, target updates not yet done."""
         self.wait(model)
-        self._send("state", {"target_updates": self.target_updates})
-        self.target_updates = 0
+        self._send("state", {"target_updates": self._target_updates(model)})
         policy_state, optimizer_state, n_updates = self._receive("state", ROUND_TIMEOUT_S)
         model.policy.load_state_dict(policy_state)
         model.policy.optimizer.load_state_dict(optimizer_state)
