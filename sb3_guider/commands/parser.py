@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 
 from sb3_guider.commands.collect import add_collect_parser
 from sb3_guider.commands.demo import add_demo_parser
@@ -44,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_distill_parser(sub)
     add_train_parser(sub)
     add_tune_parser(sub)
-    add_reproduce_parser(sub)
+    add_reproduce_parser(sub, dispatch)
     add_import_reference_parser(sub)
     add_collect_parser(sub)
     add_restore_parser(sub)
@@ -52,3 +53,14 @@ def build_parser() -> argparse.ArgumentParser:
     for command in sub.choices.values():  # one look for every sub-command's --help, wherever it is defined
         command.formatter_class = HelpFormatter
     return parser
+
+
+def dispatch(argv: Sequence[str]) -> int:
+    """
+    Run one ``guider`` sub-command in this process: ``guider reproduce`` plays its units with it.
+
+    :param argv: The sub-command and its arguments (without ``guider``).
+    :return: The sub-command's exit status (its exceptions propagate).
+    """
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))

@@ -41,7 +41,7 @@ import shlex
 import shutil
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from datetime import datetime, timezone
 from pathlib import Path
@@ -57,12 +57,19 @@ from sb3_guider.experiments.reproduction import (
     versions,
 )
 
+#: Runs one ``guider`` sub-command (its argv, without ``guider``) in this process and returns its exit status: how the
+#: runner plays a unit. The parser, which knows every sub-command, hands it in (:func:`add_reproduce_parser`), so this
+#: module imports nothing of the parser that imports it. Units run side by side send it to spawned processes: it must
+#: be a module-level function (pickled by name).
+Dispatch = Callable[[list[str]], int]
 
-def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
+
+def add_reproduce_parser(subparsers: Any, dispatch: Dispatch) -> argparse.ArgumentParser:
     """
     Register the ``reproduce`` sub-command.
 
     :param subparsers: What ``ArgumentParser.add_subparsers()`` returned.
+    :param dispatch: Runs one ``guider`` sub-command in this process (:data:`Dispatch`); the units are played with it.
     """
     parser = subparsers.add_parser(
         "reproduce",
@@ -97,7 +104,7 @@ def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
         "the other stages run one unit at a time",
     )
     parser.add_argument("--dry-run", action="store_true", help="print the plan (units, status, commands) and exit")
-    parser.set_defaults(func=reproduce_main)
+    parser.set_defaults(func=reproduce_main, dispatch=dispatch)
     return parser
 
 
@@ -169,18 +176,15 @@ def _begin(unit: Unit, log: StageLog, prefix: str) -> str | None:
     return digest
 
 
-def _run_command(argv: list[str], log_file: str | None = None) -> int:
+def _run_command(dispatch: Dispatch, argv: list[str], log_file: str | None = None) -> int:
     """Run one ``guider`` sub-command in this process (output to ``log_file`` when given); its exit status."""
-    from sb3_guider.commands.parser import build_parser
-
     with contextlib.ExitStack() as stack:
         if log_file is not None:
             handle = stack.enter_context(open(log_file, "a"))
             stack.enter_context(contextlib.redirect_stdout(handle))
             stack.enter_context(contextlib.redirect_stderr(handle))
         try:
-            args = build_parser().parse_args(argv)
-            return int(args.func(args))
+            return int(dispatch(argv))
         except BaseException:
             if log_file is not None:
                 traceback.print_exc()  # into the log; the caller gets the exception
@@ -199,10 +203,11 @@ def _with_progress(argv: list[str]) -> list[str]:
     return [arg for arg in argv if arg != "--no-progress"] if argv and argv[0] in PROGRESS_COMMANDS else argv
 
 
-def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
+def run_unit(unit: Unit, log: StageLog, index: int, total: int, dispatch: Dispatch) -> str:
     """
     Run one unit unless it is finished; return what happened (``"skipped"``, ``"ran"``).
 
+    :param dispatch: Runs the unit's ``guider`` sub-command in this process (:data:`Dispatch`).
     :raises ValueError: When an input is missing (an earlier stage has not run) or the sub-command fails.
     """
     prefix = f"[reproduce {index}/{total}] {unit.key}"
@@ -212,7 +217,7 @@ def run_unit(unit: Unit, log: StageLog, index: int, total: int) -> str:
     start = time.perf_counter()
     info: dict[str, Any] = {}
     if unit.argv is not None:
-        code = _run_command(_with_progress(unit.argv) + unit.run_flags)
+        code = _run_command(dispatch, _with_progress(unit.argv) + unit.run_flags)
         if code != 0:
             raise ValueError(f"{unit.key}: `guider {unit.argv[0]}` exited with status {code}")
     if unit.action is not None:
@@ -228,7 +233,9 @@ def _finish(unit: Unit, log: StageLog, digest: str, start: float, prefix: str, i
     print(f"{prefix}: finished in {seconds:.1f} s", flush=True)
 
 
-def run_units_side_by_side(units: Sequence[Unit], log: StageLog, first: int, total: int, jobs: int, logs: Path) -> list[str]:
+def run_units_side_by_side(
+    units: Sequence[Unit], log: StageLog, first: int, total: int, jobs: int, logs: Path, dispatch: Dispatch
+) -> list[str]:
     """
     Run independent command units (training runs) in up to ``jobs`` spawned processes at once, each with its output
     in ``logs/<key>.log``; what happened to each (``"skipped"``, ``"ran"``), in order. Every run is seeded and
@@ -236,6 +243,7 @@ def run_units_side_by_side(units: Sequence[Unit], log: StageLog, first: int, tot
 
     :param units: Units with a command and no in-process action.
     :param first: Index of the first unit in the plan (for the progress lines).
+    :param dispatch: Runs a ``guider`` sub-command (:data:`Dispatch`), in each spawned process: a module-level function.
     :raises ValueError: When a command fails (after the ones already running have finished; the rest do not start).
     """
     outcomes = ["skipped"] * len(units)
@@ -258,7 +266,8 @@ def run_units_side_by_side(units: Sequence[Unit], log: StageLog, first: int, tot
                 output = logs / f"{unit.key.replace('/', '_')}.log"
                 print(f"{prefix}: running, output in {output}", flush=True)
                 print(f"  $ guider {shlex.join(argv)}", flush=True)
-                running[pool.submit(_run_command, argv, str(output))] = (position, digest, time.perf_counter(), output)
+                future = pool.submit(_run_command, dispatch, argv, str(output))
+                running[future] = (position, digest, time.perf_counter(), output)
             if not running:
                 break
             done, _ = wait(running, return_when=FIRST_COMPLETED)
@@ -315,6 +324,9 @@ def reproduce_main(args: argparse.Namespace) -> int:
             if unit.argv is not None:
                 print(f"    guider {shlex.join(unit.argv + unit.run_flags)}")
         return 0
+    dispatch = getattr(args, "dispatch", None)
+    if dispatch is None:  # a Namespace made by hand: only the guider parser knows the sub-commands the units run
+        raise ValueError("guider reproduce needs args.dispatch (set by sb3_guider.commands.parser.build_parser)")
     out.mkdir(parents=True, exist_ok=True)
     # every invocation is kept: a run made in pieces (--stages, --seeds) lists all the commands that made it
     history = out / "command.json"
@@ -335,11 +347,11 @@ def reproduce_main(args: argparse.Namespace) -> int:
     while index < len(selected):
         batch = list(itertools.takewhile(_runs_side_by_side, selected[index:])) if args.jobs > 1 else []
         if len(batch) > 1:
-            done = run_units_side_by_side(batch, log, index + 1, len(selected), args.jobs, out / "logs")
+            done = run_units_side_by_side(batch, log, index + 1, len(selected), args.jobs, out / "logs", dispatch)
             outcomes += [(unit.key, what) for unit, what in zip(batch, done, strict=True)]
             index += len(batch)
         else:
-            outcomes.append((selected[index].key, run_unit(selected[index], log, index + 1, len(selected))))
+            outcomes.append((selected[index].key, run_unit(selected[index], log, index + 1, len(selected), dispatch)))
             index += 1
     ran = sum(1 for _, what in outcomes if what == "ran")
     print(
