@@ -21,9 +21,10 @@ whose hash is unchanged; a unit that was interrupted resumes from its own checkp
 evolution's per-generation log, the evaluation's ``results.jsonl``); a unit whose configuration changed is rerun after
 its old folder is moved aside to ``<folder>.stale-<n>`` (nothing is deleted); a changed evaluation starts from the old
 one's finished units (each keyed by its method, the content of its checkpoint and program, condition and seeds), so
-evaluating more seeds plays only the new ones. A long ``paper`` run goes in pieces: ``--stages train --seeds 0 1``,
-then ``--seeds 2 3 4``, then ``--stages evolve evaluate report``. ``--jobs N`` runs up to N training units at once,
-each in its own process (output in ``OUT/logs/``).
+evaluating more seeds plays only the new ones, and a changed ``safety`` distillation starts from the old one's files
+(its own stage log keeps the rounds whose settings still hold: a second DAgger round collects only round 1). A long
+``paper`` run goes in pieces: ``--stages train --seeds 0 1``, then ``--seeds 2 3 4``, then ``--stages evolve evaluate
+report``. ``--jobs N`` runs up to N training units at once, each in its own process (output in ``OUT/logs/``).
 
 Presets (``--preset``): ``quick`` (minutes on a laptop; what ``make demo`` runs), ``paper`` (the paper's settings:
 3 x 0.5 M joint world steps, 5 seeds, 100 trials per condition, a 10 x 10 evolution; hours), or the path of a YAML
@@ -150,6 +151,16 @@ def _offer_finished_units(stale: Path, folder: Path) -> bool:
     return True
 
 
+def _offer_finished_rounds(stale: Path, folder: Path) -> bool:
+    """Start a changed privileged distillation from the old one's files; whether there were any."""
+    if not (stale / "stages.json").is_file():
+        return False
+    # guider distill --teacher simulator keys each collection and training round by what determines it (a second
+    # DAgger round or more epochs leave round 0's labels valid), so it reuses what still holds and redoes the rest.
+    shutil.copytree(stale, folder, ignore=shutil.ignore_patterns("*.lock"))
+    return True
+
+
 def _begin(unit: Unit, log: StageLog, prefix: str) -> str | None:
     """
     Everything before a unit's work: skip it when finished, move a changed one's old results aside, record the start.
@@ -169,6 +180,8 @@ def _begin(unit: Unit, log: StageLog, prefix: str) -> str | None:
         print(f"{prefix}: configuration changed, old results moved to {stale}", flush=True)
         if unit.stage == "evaluate" and _offer_finished_units(stale, unit.folder):
             print(f"{prefix}: the old evaluation's finished units are offered for reuse", flush=True)
+        if unit.stage == "safety" and _offer_finished_rounds(stale, unit.folder):
+            print(f"{prefix}: the old distillation's finished rounds are offered for reuse", flush=True)
     print(f"{prefix}: {status} ...", flush=True)
     if unit.argv is not None:
         print(f"  $ guider {shlex.join(unit.argv + unit.run_flags)}", flush=True)

@@ -402,3 +402,28 @@ def test_trials_override_shortens_only_the_evaluation(tmp_path):
     assert all(short[key].argv == full[key].argv for key in full if key != "maritime/evaluate")
     with pytest.raises(ValueError, match="--trials"):
         plan(preset, tmp_path / "run", ["maritime"], [0], None, trials=0)
+
+
+def test_a_changed_safety_unit_starts_from_the_old_rounds_and_an_evaluation_does_not_inherit_them(tmp_path, capsys):
+    from sb3_guider.commands.reproduce import _begin
+    from sb3_guider.common.stages import StageLog
+    from sb3_guider.experiments.reproduction import Unit
+
+    log = StageLog(tmp_path / "stages.json")
+    for stage in ("safety", "evaluate"):
+        folder = tmp_path / stage
+        folder.mkdir()
+        (folder / "stages.json").write_text("{}")
+        (folder / "labels_0.npz").write_bytes(b"round 0")
+        (folder / "stages.json.lock").write_text("")
+        log.begin(f"maritime/{stage}", "old-hash")
+        unit = Unit(f"maritime/{stage}", stage, ["distill", "--rounds", "2"], folder=folder, out=tmp_path)
+        assert _begin(unit, log, stage) is not None
+        assert (tmp_path / f"{stage}.stale-1" / "labels_0.npz").read_bytes() == b"round 0"  # nothing is deleted
+    stdout = capsys.readouterr().out
+    # the distillation resumes from its old files (its own stage log decides what still holds), locks excluded
+    assert "finished rounds are offered for reuse" in stdout
+    assert (tmp_path / "safety" / "labels_0.npz").read_bytes() == b"round 0"
+    assert not (tmp_path / "safety" / "stages.json.lock").exists()
+    # an evaluation without results.jsonl starts empty
+    assert not (tmp_path / "evaluate").exists() or not any((tmp_path / "evaluate").iterdir())

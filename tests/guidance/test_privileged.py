@@ -50,6 +50,20 @@ def test_rounds_write_their_files_and_a_rerun_skips_them(tmp_path, checkpoint):
     assert ran == ["train-0", "collect-1", "train-1", "validate"]
 
 
+def test_a_second_round_added_to_a_finished_distillation_reuses_the_first(tmp_path, checkpoint):
+    scenarios = [ScenarioConfig(n_robots=3, n_obstacles=3, n_vortices=2, min_start_goal=20.0)]
+    one = PrivilegedDistillConfig(rounds=1, states_per_round=120, epochs=2, pgm={"d_model": 16, "n_heads": 2})
+    distill_privileged(tmp_path, checkpoint, one, scenarios, progress=False, log=lambda line: None)
+    labels_0 = (tmp_path / "labels_0.npz").read_bytes()
+    lines: list[str] = []
+    two = PrivilegedDistillConfig(**{**one.__dict__, "rounds": 2})
+    report = distill_privileged(tmp_path, checkpoint, two, scenarios, progress=False, log=lines.append)
+    ran = [line.split(":")[0].split()[-1] for line in lines if "running" in line]
+    assert ran == ["collect-1", "train-1", "validate"]  # round 0's labels and PGM stand
+    assert (tmp_path / "labels_0.npz").read_bytes() == labels_0
+    assert set(report["safety_by_round"]) == {"0", "1"}  # one round against two, on round 1's held-out states
+
+
 def test_bad_settings_are_refused(tmp_path, checkpoint):
     with pytest.raises(ValueError, match="rounds"):
         PrivilegedDistillConfig(rounds=0)
