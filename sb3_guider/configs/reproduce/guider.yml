@@ -24,7 +24,7 @@ train:
   checkpoint_every: 500000
 safety:
   snapshots: 60000         # labelled robot states per round (and a quarter as many held out), 3-12 robots
-  rounds: 1                # one DAgger round (the preset of a longer session: 2)
+  rounds: 2                # DAgger rounds: round 1 collects under round 0's veto, trains on both (120,000 states)
   epochs: 30
   pos_weight: 5            # weight of a colliding (state, action) pair: 0.3-0.6 % of the pairs collide
   alpha: 0.25              # CVaR level the behaviour acts on while its states are collected
