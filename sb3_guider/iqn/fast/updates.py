@@ -102,6 +102,7 @@ class FastUpdates(OffPolicyAlgorithm):
         self.logger.record("train/quantile_loss", loss)
         return True
 
+    @th.no_grad()  # nothing records a graph: the passes are explicit
     def _explicit_step(self, passes: Passes, batch_size: int) -> float:
         """One gradient step of IQN's loop, its passes explicit (compiled or not), then ``optimizer.step()``."""
         # Sample replay buffer
