@@ -2,10 +2,28 @@
 Optuna studies of PGM-IQN's guidance settings: what ``guider tune`` runs (its ``--help`` describes the study, the
 scaling out and the seeding); :func:`run_tune` with a :class:`TuneSettings` from Python.
 
-Trials are handed out as tickets (WAITING trials claimed atomically) so that a study shared by many processes ends
-with exactly its total. Optuna's own ``MaxTrialsCallback`` counts finished trials and lets processes that start
-together overshoot the total, and its heartbeat (``RetryFailedTrialCallback``) exists for RDB storages only (not
-for the journal file, Optuna 5.1), so the tickets and the check of a trial's recorded process stay.
+Trials are handed out as tickets (WAITING trials claimed under a lock, :func:`claim_trial`) so that a study shared
+by many processes ends with exactly its total, no trial lost and none run twice. Optuna's own mechanisms do not give
+that. Measured with Optuna 5.1.0 (``python benchmarks/optuna_max_trials.py --repeats 30``: two processes start
+together on a fresh study of 8 trials, objectives sleep up to 50 ms, 30 repetitions per storage and variant;
+``docs/tune.md`` has the table):
+
+- ``Study.optimize`` with ``MaxTrialsCallback(8)`` (it counts COMPLETE trials) ran 9 trials in 29 of 30 studies on
+  SQLite (the default storage) and in 30 of 30 on the journal file: the process that sees 7 complete starts another
+  while the other process still runs the 8th;
+- counting RUNNING and WAITING trials too (``states=(COMPLETE, PRUNED, RUNNING, WAITING)``) still ran 9 in 14 of 30
+  on SQLite, and on the journal file in 8 of 100 with sleeps of up to 10 ms (both processes count 7 trials at once,
+  then both create one): a check, then a create, with nothing atomic between;
+- ``Study.ask`` on enqueued trials (Optuna's queue, which the defaults trial and ``RetryHeartbeatStaleTrialCallback``'s
+  retries use) gave one trial to both processes in 22 of 30 studies on SQLite (its ``WAITING -> RUNNING`` is a read
+  then a write, and SQLite ignores the row lock), and creates a new trial whenever the queue is empty;
+- heartbeats, which fail a killed process's trial so that ``RetryHeartbeatStaleTrialCallback`` (formerly
+  ``RetryFailedTrialCallback``) retries it, exist for RDB storages only (``JournalStorage`` has none in 5.1.0), and
+  only ``Study.optimize`` runs them.
+
+So the tickets stay, and so does the check of a trial's recorded process after a kill (:func:`fail_dead_running`),
+which works on every storage; both use Optuna's public API (``Study.ask`` under the claim lock, ``Study.tell`` for
+FAIL), but for the parameters an enqueued trial was given (its ``fixed_params`` system attribute).
 """
 
 from __future__ import annotations
@@ -803,32 +821,33 @@ def _format_scores(scores: dict[str, float]) -> str:
     return " ".join(f"{k}={v:.3f}" for k, v in scores.items() if k != "episodes")
 
 
-def claim_trial(study: optuna.Study) -> optuna.Trial | None:
+def claim_trial(study: optuna.Study, storage: BaseStorage) -> optuna.Trial | None:
     """
     Atomically take a WAITING trial (a ticket) of the study, or ``None`` when none is left.
 
-    ``Study.ask`` would create a new trial when it finds none, overshooting the total when several processes race
-    for the last ticket; here only the storage's ``WAITING -> RUNNING`` transition hands out trials, under a
-    :func:`study_lock`: that transition is a read then a write, and SQLite ignores the row lock Optuna asks for, so two
-    processes could both take one ticket (seen: two runs of one trial number writing one model file).
+    ``Study.ask`` takes the first WAITING trial, but creates a new trial when it finds none (overshooting the total
+    when several processes race for the last ticket), and its ``WAITING -> RUNNING`` transition is a read then a
+    write that SQLite does not lock (it ignores the row lock Optuna asks for), so two processes can both take one
+    ticket (seen: two runs of one trial number writing one model file; measured by
+    ``benchmarks/optuna_max_trials.py``). So ``ask`` is called only under a :func:`study_lock` and only when a WAITING
+    trial is there: no other claimer can take it meanwhile.
 
     :param study: The study.
+    :param storage: The storage the study is on (the lock lives there).
     """
-    from optuna.exceptions import UpdateFinishedTrialError
-
-    storage = study._storage  # the study's own storage object, as Study.ask uses it
     with study_lock(storage, f"{study.study_name}.guider-claim-lock"):
-        for frozen in study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-            try:
-                if storage.set_trial_state_values(frozen._trial_id, state=TrialState.RUNNING):
-                    # whose it is, at once: a later run can then tell a trial of a killed process from a live one
-                    storage.set_trial_user_attr(frozen._trial_id, WORKER_ATTR, this_worker())
-                    storage.set_trial_user_attr(frozen._trial_id, WORKER_START_ATTR, _process_start(os.getpid()))
-                    storage.set_trial_user_attr(frozen._trial_id, WORKER_PIDNS_ATTR, _pid_namespace())
-                    return optuna.Trial(study, frozen._trial_id)
-            except UpdateFinishedTrialError:
-                continue  # another process ran it meanwhile
-    return None
+        waiting = {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,))}
+        if not waiting:
+            return None
+        trial = study.ask()
+        if trial.number not in waiting:  # a process outside the lock (not guider tune) took the tickets meanwhile
+            study.tell(trial, state=TrialState.FAIL)  # a failed trial does not count towards the total
+            return None
+        # whose it is, at once: a later run can then tell a trial of a killed process from a live one
+        trial.set_user_attr(WORKER_ATTR, this_worker())
+        trial.set_user_attr(WORKER_START_ATTR, _process_start(os.getpid()))
+        trial.set_user_attr(WORKER_PIDNS_ATTR, _pid_namespace())
+        return trial
 
 
 def run_trial(study: optuna.Study, trial: optuna.Trial, ctx: TuneContext) -> str:
@@ -943,11 +962,12 @@ def fail_dead_running(study: optuna.Study) -> list[int]:
             continue  # its pid means nothing here
         if worker_alive(trial.user_attrs.get(WORKER_ATTR), trial.user_attrs.get(WORKER_START_ATTR)) is not False:
             continue
-        if study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
+        if _tell_failed(study, trial.number):
             attrs = {"retry_of": trial.number}
             if trial.user_attrs.get("defaults"):
                 attrs["defaults"] = True
-            # what it sampled, or (killed before sampling) what it was enqueued with, such as the defaults
+            # what it sampled, or (killed before sampling) what it was enqueued with, such as the defaults (Optuna
+            # keeps those in the system attribute "fixed_params"; there is no public accessor)
             params = {**trial.system_attrs.get("fixed_params", {}), **trial.params}
             study.enqueue_trial(params, user_attrs=attrs, skip_if_exists=False)
             numbers.append(trial.number)
@@ -965,9 +985,20 @@ def fail_running(study: optuna.Study) -> list[int]:
     """
     numbers = []
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL)
-        numbers.append(trial.number)
+        if _tell_failed(study, trial.number):
+            numbers.append(trial.number)
     return numbers
+
+
+def _tell_failed(study: optuna.Study, number: int) -> bool:
+    """Tell the RUNNING trial ``number`` FAIL; ``False`` when it has finished meanwhile (its process told it)."""
+    from optuna.exceptions import UpdateFinishedTrialError
+
+    try:
+        study.tell(number, state=TrialState.FAIL)
+    except (ValueError, UpdateFinishedTrialError):  # "Cannot tell a COMPLETE trial", or finished between read and write
+        return False
+    return True
 
 
 def setup_study(
@@ -1256,7 +1287,7 @@ def run_tune(settings: TuneSettings) -> dict[str, Any]:
     study = setup_study(storage, name, ctx, fingerprint, total, fail_stale=settings.fail_running)
     ran: list[dict[str, Any]] = []
     while settings.n_trials is None or len(ran) < settings.n_trials:
-        trial = claim_trial(study)
+        trial = claim_trial(study, storage)
         if trial is None:
             break
         ran.append({"trial": trial.number, "state": run_trial(study, trial, ctx)})

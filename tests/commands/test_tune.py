@@ -91,8 +91,18 @@ def tune(capsys, preset, pgm, out, *extra):
 
 
 def load(out, name="tiny"):
+    return opened(out, name)[0]
+
+
+def opened(out, name="tiny"):
+    """The study and the storage it is on (claim_trial takes its lock there)."""
     storage, _ = open_storage(None, Path(out))
-    return optuna.load_study(study_name=name, storage=storage)
+    return optuna.load_study(study_name=name, storage=storage), storage
+
+
+def in_memory():
+    storage = optuna.storages.InMemoryStorage()
+    return optuna.create_study(storage=storage), storage
 
 
 # ---------------------------------------------------------------------- a study in one process
@@ -243,20 +253,35 @@ def test_trial_seeded_sampler_gives_a_trial_the_same_draws_in_any_process():
 
 
 def test_claiming_never_creates_a_trial():
-    study = optuna.create_study()
-    assert claim_trial(study) is None and study.trials == []
+    study, storage = in_memory()
+    assert claim_trial(study, storage) is None and study.trials == []
     study.enqueue_trial({"x": 0.5})
-    trial = claim_trial(study)
+    trial = claim_trial(study, storage)
     assert trial is not None and trial.number == 0 and trial.suggest_float("x", 0, 1) == 0.5
-    assert claim_trial(study) is None and len(study.trials) == 1 and study.trials[0].state == TrialState.RUNNING
+    assert claim_trial(study, storage) is None and len(study.trials) == 1 and study.trials[0].state == TrialState.RUNNING
+    assert optuna.get_all_study_names(storage) == [study.study_name]  # the claim lock was released
+
+
+def test_a_claim_that_finds_its_ticket_taken_outside_the_lock_fails_the_trial_ask_made():
+    study, storage = in_memory()
+    study.enqueue_trial({"x": 0.5})
+    real_ask = study.ask
+
+    def ask_after_another_process():  # a plain Optuna process pops the ticket between the claim's look and its ask
+        real_ask()
+        return real_ask()
+
+    study.ask = ask_after_another_process
+    assert claim_trial(study, storage) is None
+    assert [t.state for t in study.trials] == [TrialState.RUNNING, TrialState.FAIL]  # the extra trial does not count
 
 
 def test_tickets_top_up_to_the_total_and_replace_failed_and_stale_trials():
-    study = optuna.create_study()
+    study, storage = in_memory()
     assert issue_tickets(study, 3, {"x": 0.25}) == 3  # the defaults first, then blank tickets
     assert [t.system_attrs["fixed_params"] for t in study.trials] == [{"x": 0.25}, {}, {}]
     assert issue_tickets(study, 3, {"x": 0.25}) == 0  # topping up again adds nothing
-    crashed, killed = claim_trial(study), claim_trial(study)
+    crashed, killed = claim_trial(study, storage), claim_trial(study, storage)
     study.tell(crashed, state=TrialState.FAIL)
     assert killed.number == 1 and issue_tickets(study, 3, {"x": 0.25}) == 1  # the failed trial is replaced
     assert fail_running(study) == [1] and issue_tickets(study, 3, {"x": 0.25}) == 1  # so is a stale RUNNING one
@@ -346,11 +371,11 @@ def test_a_plain_rerun_after_a_kill_fails_the_dead_trial_reruns_its_parameters_a
     preset, out = write_preset(tmp_path, n_trials=2), tmp_path / "study"
     code, summary = tune(capsys, preset, pgm, out, "--n-trials", "0")  # the study and its tickets, nothing run
     assert code == 0 and summary["ran"] == [] and summary["best"] is None
-    study = load(out)
-    killed = claim_trial(study)  # the defaults trial, claimed (it is RUNNING) by a process then killed
+    study, storage = opened(out)
+    killed = claim_trial(study, storage)  # the defaults trial, claimed (it is RUNNING) by a process then killed
     assert study.trials[0].user_attrs[WORKER_ATTR].endswith(f":{os.getpid()}")
     worker = study.trials[0].user_attrs[WORKER_ATTR].rsplit(":", 1)[0] + f":{_dead_pid()}"
-    study._storage.set_trial_user_attr(killed._trial_id, WORKER_ATTR, worker)
+    killed.set_user_attr(WORKER_ATTR, worker)
     assert worker_alive(worker) is False and worker_alive(f"{worker.rsplit(':', 1)[0]}:{os.getpid()}") is True
     assert worker_alive("another-machine:1") is None
 
@@ -367,7 +392,7 @@ def test_a_plain_rerun_after_a_kill_fails_the_dead_trial_reruns_its_parameters_a
 def test_a_trial_of_a_live_process_stays_running_and_the_hint_names_fail_running(tmp_path, capsys, pgm):
     preset, out = write_preset(tmp_path, n_trials=1), tmp_path / "study"
     assert tune(capsys, preset, pgm, out, "--n-trials", "0")[0] == 0
-    claim_trial(load(out))  # RUNNING, owned by this (live) process
+    claim_trial(*opened(out))  # RUNNING, owned by this (live) process
     code = main(["tune", "--config", str(preset), "--pgm", str(pgm), "--out", str(out)])
     text = capsys.readouterr().out
     assert code == 0 and load(out).trials[0].state == TrialState.RUNNING and not (out / "best.json").exists()
@@ -377,15 +402,15 @@ def test_a_trial_of_a_live_process_stays_running_and_the_hint_names_fail_running
 def test_only_trials_of_gone_processes_of_this_machine_and_pid_namespace_are_failed_and_enqueued_again():
     from sb3_guider.experiments.tuning import WORKER_ATTR, WORKER_PIDNS_ATTR, fail_dead_running, this_worker
 
-    study = optuna.create_study()
+    study, storage = in_memory()
     issue_tickets(study, 4, {"x": 0.25})
-    trials = [claim_trial(study) for _ in range(4)]
+    trials = [claim_trial(study, storage) for _ in range(4)]
     host = this_worker().rsplit(":", 1)[0]
     dead = f"{host}:{_dead_pid()}"
     owners = {0: dead, 1: this_worker(), 2: "another-machine:12345", 3: dead}
     for trial in trials:
-        study._storage.set_trial_user_attr(trial._trial_id, WORKER_ATTR, owners[trial.number])
-    study._storage.set_trial_user_attr(trials[3]._trial_id, WORKER_PIDNS_ATTR, "pid:[1]")  # another container
+        trial.set_user_attr(WORKER_ATTR, owners[trial.number])
+    trials[3].set_user_attr(WORKER_PIDNS_ATTR, "pid:[1]")  # another container
     assert fail_dead_running(study) == [0]
     states = [t.state for t in study.trials]
     assert states == [TrialState.FAIL, TrialState.RUNNING, TrialState.RUNNING, TrialState.RUNNING, TrialState.WAITING]
