@@ -244,7 +244,8 @@ def make_veto(veto: str | None, threshold: float = 0.5) -> Any:
     """
     if veto is None:
         return None
-    from sb3_guider.guidance.veto import PGMSafetyRisk, SafetyVeto, SimulatorRisk
+    from sb3_guider.guidance.simulator_teacher import SimulatorRisk
+    from sb3_guider.guidance.veto import PGMSafetyRisk, SafetyVeto
 
     if veto == "simulator":
         return SafetyVeto(SimulatorRisk(), threshold)

@@ -32,6 +32,7 @@ from sb3_guider.guidance.pgm import (
 from sb3_guider.guidance.planner import PlannerConfig, PlannerTeacher
 from sb3_guider.guidance.policies import GUIDED_POLICIES, GuidedIQNPolicy, guide_policy, guided_policy_class, load_model
 from sb3_guider.guidance.simulator_teacher import (
+    SimulatorRisk,
     SimulatorTeacher,
     SimulatorTeacherConfig,
     WorldLabels,
@@ -48,7 +49,7 @@ from sb3_guider.guidance.snapshots import (
 )
 from sb3_guider.guidance.store import LabelledSet, LabelStore, label_snapshots
 from sb3_guider.guidance.teacher import COARSE_GROUPS, COARSE_NAMES, FINE_TO_COARSE, Label, LabelFailure, Teacher, action_name
-from sb3_guider.guidance.veto import CollisionRisk, PGMSafetyRisk, SafetyVeto, SimulatorRisk
+from sb3_guider.guidance.veto import CollisionRisk, PGMSafetyRisk, SafetyVeto
 
 __all__ = [
     "BRANCH_COARSE",

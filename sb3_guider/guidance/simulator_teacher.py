@@ -376,3 +376,32 @@ def collect_privileged_labels(
     if bar is not None:
         bar.close()
     return {name: np.concatenate(values) for name, values in parts.items()}
+
+
+class SimulatorRisk:
+    """
+    The simulator teacher's ``doomed`` flags of the world the harness binds (privileged; for measuring the ceiling).
+
+    :param config: :class:`SimulatorTeacherConfig` keyword arguments.
+    """
+
+    def __init__(self, **config: Any) -> None:
+        self.teacher = SimulatorTeacher(SimulatorTeacherConfig(**config))
+        self.world: BatchedWorld | None = None
+
+    def bind_world(self, world: BatchedWorld) -> None:
+        """The one-world engine whose robots the observations belong to (in robot order)."""
+        self.world = world
+
+    def collision_probability(self, observation: np.ndarray) -> np.ndarray:
+        """``(n_robots, 9)`` doomed flags of every robot of the bound world (rows in robot order)."""
+        if self.world is None:
+            raise RuntimeError("SimulatorRisk needs the world: the evaluation harness binds it (bind_world)")
+        labels = self.teacher.evaluate(self.world)
+        doomed = labels.doomed[0]
+        if len(observation) != doomed.shape[0]:
+            raise ValueError(
+                f"SimulatorRisk got {len(observation)} observations for a world of {doomed.shape[0]} robots: "
+                "it needs every robot's row in robot order (a stateful method)"
+            )
+        return doomed

@@ -10,7 +10,8 @@ action is flagged, only the least risky ones stay (a tie keeps the agent's own c
 Sources of the collision probability (:class:`CollisionRisk`):
 
 - :class:`PGMSafetyRisk`: the PGM's safety head on the 39-D observation (deployable: no simulator, no LLM);
-- :class:`SimulatorRisk`: the privileged :class:`~sb3_guider.guidance.simulator_teacher.SimulatorTeacher`'s
+- :class:`~sb3_guider.guidance.simulator_teacher.SimulatorRisk`: the privileged
+  :class:`~sb3_guider.guidance.simulator_teacher.SimulatorTeacher`'s
   ``doomed`` flags, from the true world (the ceiling of what a distilled safety head can give; needs the harness to
   bind the world).
 """
@@ -57,37 +58,6 @@ class PGMSafetyRisk:
     def collision_probability(self, observation: np.ndarray) -> np.ndarray:
         """``(n, 9)`` predicted probability that the action leads to an unavoidable collision."""
         return self.model.collision_probability(np.asarray(observation, dtype=np.float32).reshape(-1, 39))
-
-
-class SimulatorRisk:
-    """
-    The simulator teacher's ``doomed`` flags of the world the harness binds (privileged; for measuring the ceiling).
-
-    :param config: :class:`~sb3_guider.guidance.simulator_teacher.SimulatorTeacherConfig` keyword arguments.
-    """
-
-    def __init__(self, **config: Any) -> None:
-        from sb3_guider.guidance.simulator_teacher import SimulatorTeacher, SimulatorTeacherConfig
-
-        self.teacher = SimulatorTeacher(SimulatorTeacherConfig(**config))
-        self.world: BatchedWorld | None = None
-
-    def bind_world(self, world: BatchedWorld) -> None:
-        """The one-world engine whose robots the observations belong to (in robot order)."""
-        self.world = world
-
-    def collision_probability(self, observation: np.ndarray) -> np.ndarray:
-        """``(n_robots, 9)`` doomed flags of every robot of the bound world (rows in robot order)."""
-        if self.world is None:
-            raise RuntimeError("SimulatorRisk needs the world: the evaluation harness binds it (bind_world)")
-        labels = self.teacher.evaluate(self.world)
-        doomed = labels.doomed[0]
-        if len(observation) != doomed.shape[0]:
-            raise ValueError(
-                f"SimulatorRisk got {len(observation)} observations for a world of {doomed.shape[0]} robots: "
-                "it needs every robot's row in robot order (a stateful method)"
-            )
-        return doomed
 
 
 class SafetyVeto:

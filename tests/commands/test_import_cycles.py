@@ -1,5 +1,5 @@
-"""The commands and the zoo glue import in one direction: no module of theirs is part of an import cycle, counting
-the imports inside functions (lint-imports checks the layers, not the cycles inside one layer)."""
+"""Every package imports in one direction: no module of theirs is part of an import cycle, counting the imports
+inside functions (lint-imports checks the layers, not the cycles inside one layer)."""
 
 import pytest
 
@@ -8,7 +8,10 @@ from sb3_guider.commands import reproduce as rep
 
 grimp = pytest.importorskip("grimp")  # import-linter's graph builder (a dev dependency)
 
-PACKAGES = ("sb3_guider.commands", "sb3_guider.zoo")
+PACKAGES = tuple(
+    f"sb3_guider.{name}"
+    for name in ("commands", "zoo", "experiments", "evaluation", "guidance", "evolution", "ieqn", "baselines", "common")
+)
 
 
 def _cycles(graph, package):
