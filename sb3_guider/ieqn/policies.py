@@ -1,6 +1,6 @@
 """Policies for IEQN: an implicit expectile network ``E_θ(s, τ)`` with a fraction mapper ``M_φ(s, τ)``.
 
-The expectile network is :class:`~sb3_guider.iqn.policies.ImplicitQuantileNetwork` (same features extractor, torso,
+The expectile network is :class:`~sb3_guider.iqn.networks.ImplicitQuantileNetwork` (same features extractor, torso,
 cosine embedding and head); the mapper reuses its state embedding ``ψ(s)``. Calling the network returns *imputed
 quantiles* ``Q(s, τ)[b] = E_θ(s, M_φ(s, τ)[b])[b]``, so the quantile-based hooks of
 :class:`~sb3_guider.iqn.policies.IQNPolicy` (risk adapters, ``quantiles_at``, ``uncertainty``) work unchanged.
@@ -25,7 +25,8 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_guider.common.risk import RiskDistortion
-from sb3_guider.iqn.policies import ImplicitQuantileNetwork, IQNPolicy, MultiRobotExtractor, _batch_size
+from sb3_guider.iqn.networks import ImplicitQuantileNetwork, MultiRobotExtractor, _batch_size
+from sb3_guider.iqn.policies import IQNPolicy
 
 #: Fractions are clamped to ``[FRACTION_EPS, 1 - FRACTION_EPS]`` before the logit of the mapper.
 FRACTION_EPS = 1e-6

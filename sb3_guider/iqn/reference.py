@@ -28,7 +28,7 @@ from torch import nn
 
 from sb3_guider.iqn.iqn import IQN
 
-#: Reference ``IQN_Policy`` layer -> layer of :class:`~sb3_guider.iqn.policies.ImplicitQuantileNetwork` (of a
+#: Reference ``IQN_Policy`` layer -> layer of :class:`~sb3_guider.iqn.networks.ImplicitQuantileNetwork` (of a
 #: ``MultiRobotPolicy``); each with its ``.weight`` and ``.bias``.
 REFERENCE_KEY_MAP: dict[str, str] = {
     "self_encoder.0": "features_extractor.ego_encoder.0",

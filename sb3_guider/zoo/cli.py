@@ -44,7 +44,7 @@ def register_zoo() -> None:
     from sb3_guider.common.buffers import MultiRobotDictReplayBuffer, MultiRobotReplayBuffer
     from sb3_guider.ieqn import IEQN
     from sb3_guider.iqn import IQN
-    from sb3_guider.iqn.policies import MultiRobotExtractor
+    from sb3_guider.iqn.networks import MultiRobotExtractor
     from sb3_guider.zoo.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 
     rl_zoo3.utils.ALGOS.update({"iqn": IQN, "ieqn": IEQN})

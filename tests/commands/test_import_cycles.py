@@ -1,5 +1,6 @@
 """Every package imports in one direction: no module of theirs is part of an import cycle, counting the imports
-inside functions (lint-imports checks the layers, not the cycles inside one layer)."""
+inside functions (lint-imports checks the layers, not the cycles inside one layer). Imports under ``TYPE_CHECKING``
+never run, so they do not count (``iqn.fast.learner_process`` names ``IQN`` in its annotations that way)."""
 
 import pytest
 
@@ -10,7 +11,7 @@ grimp = pytest.importorskip("grimp")  # import-linter's graph builder (a dev dep
 
 PACKAGES = tuple(
     f"sb3_guider.{name}"
-    for name in ("commands", "zoo", "experiments", "evaluation", "guidance", "evolution", "ieqn", "baselines", "common")
+    for name in ("commands", "zoo", "experiments", "evaluation", "guidance", "evolution", "ieqn", "iqn", "baselines", "common")
 )
 
 
@@ -24,7 +25,7 @@ def _cycles(graph, package):
 
 @pytest.mark.parametrize("package", PACKAGES)
 def test_no_module_of_the_package_is_in_an_import_cycle(package):
-    graph = grimp.build_graph("sb3_guider", "guider_envs", cache_dir=None)
+    graph = grimp.build_graph("sb3_guider", "guider_envs", cache_dir=None, exclude_type_checking_imports=True)
     assert list(_cycles(graph, package)) == []
 
 

@@ -11,8 +11,8 @@ is the closed form ``Σ_j w_ij · clamp(θ_i − y_j, −κ, κ) / (κ N' B)``. 
 products; ``tests/iqn/test_explicit_backward.py`` compares them, and 200 updates of both came out bit-identical on
 the development machine).
 
-It covers the networks the policies build by default: an :class:`~sb3_guider.iqn.policies.ImplicitQuantileNetwork`
-whose features extractor is :class:`~sb3_guider.iqn.policies.MultiRobotExtractor` (ReLU encoders) or SB3's
+It covers the networks the policies build by default: an :class:`~sb3_guider.iqn.networks.ImplicitQuantileNetwork`
+whose features extractor is :class:`~sb3_guider.iqn.networks.MultiRobotExtractor` (ReLU encoders) or SB3's
 ``FlattenExtractor``, whose torso and head are ``create_mlp`` stacks of biased ``Linear`` layers with ReLU, on float32
 parameters that all require gradients. :func:`explicit_backward_for` says why another network is not covered, and
 IQN then trains it through autograd as before.
@@ -34,7 +34,7 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
-from sb3_guider.iqn.policies import ImplicitQuantileNetwork, MultiRobotExtractor, _batch_size
+from sb3_guider.iqn.networks import ImplicitQuantileNetwork, MultiRobotExtractor, _batch_size
 from sb3_guider.iqn.utils import td_targets
 
 _threshold_backward = th.ops.aten.threshold_backward  # grad · (output > 0): ReLU's backward from its output

@@ -35,7 +35,8 @@ from sb3_guider.iqn.fast.explicit_backward import (
     explicit_backward_for,
 )
 from sb3_guider.iqn.fast.learner_process import LearnerProcess
-from sb3_guider.iqn.policies import ImplicitQuantileNetwork, IQNPolicy, LayerWatch
+from sb3_guider.iqn.networks import ImplicitQuantileNetwork
+from sb3_guider.iqn.policies import IQNPolicy, LayerWatch
 from sb3_guider.iqn.utils import td_targets
 
 SelfFastUpdates = TypeVar("SelfFastUpdates", bound="FastUpdates")
