@@ -153,7 +153,7 @@ def _check_guider_args(command: str, options: argparse.Namespace) -> None:
 
 def _print_enjoy_statistics() -> None:
     """rl-zoo's enjoy prints episode statistics only for ``--n-envs 1``; a guider env has one slot per robot."""
-    from sb3_guider.zoo import vec_env
+    import sb3_guider.zoo.vec_env as vec_env
 
     env = vec_env.LAST_TEST_ENV
     if env is not None:

@@ -1,6 +1,5 @@
 """Every package imports in one direction: no module of theirs is part of an import cycle, counting the imports
-inside functions (lint-imports checks the layers, not the cycles inside one layer). Imports under ``TYPE_CHECKING``
-never run, so they do not count (``iqn.fast.learner_process`` names ``IQN`` in its annotations that way)."""
+inside functions and those under ``TYPE_CHECKING`` (lint-imports checks the layers, not the cycles inside one layer)."""
 
 import pytest
 
@@ -25,7 +24,7 @@ def _cycles(graph, package):
 
 @pytest.mark.parametrize("package", PACKAGES)
 def test_no_module_of_the_package_is_in_an_import_cycle(package):
-    graph = grimp.build_graph("sb3_guider", "guider_envs", cache_dir=None, exclude_type_checking_imports=True)
+    graph = grimp.build_graph("sb3_guider", "guider_envs", cache_dir=None)
     assert list(_cycles(graph, package)) == []
 
 

@@ -36,7 +36,7 @@ import multiprocessing as mp
 import traceback
 from multiprocessing.connection import Connection, wait
 from multiprocessing.shared_memory import SharedMemory
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import Any, NoReturn, Protocol
 
 import numpy as np
 import torch as th
@@ -44,8 +44,33 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import set_random_seed
 
-if TYPE_CHECKING:
-    from sb3_guider.iqn.iqn import IQN
+
+class IQN(Protocol):
+    """What the learner reads and sets of the IQN model whose updates it runs (a protocol, so that this module, which
+    :mod:`sb3_guider.iqn.fast.updates` imports, does not import :class:`~sb3_guider.iqn.IQN` back)."""
+
+    policy: Any
+    quantile_net: Any
+    replay_buffer: Any
+    logger: Any
+    device: Any
+    n_envs: int
+    seed: int | None
+    num_timesteps: int
+    target_update_interval: int
+    learner_process: bool
+    _n_calls: int
+    _n_updates: int
+    _current_progress_remaining: float
+
+    def save(self, *args: Any, **kwargs: Any) -> Any: ...
+    def set_logger(self, *args: Any, **kwargs: Any) -> Any: ...
+    def train(self, *args: Any, **kwargs: Any) -> Any: ...
+    def _on_step(self, *args: Any, **kwargs: Any) -> Any: ...
+    def _update_target_network(self, *args: Any, **kwargs: Any) -> Any: ...
+    def _explicit_passes(self, *args: Any, **kwargs: Any) -> Any: ...
+    def _compiled_update_state(self, *args: Any, **kwargs: Any) -> Any: ...
+
 
 #: Seconds to wait for the learner to start, to answer a round, and to exit.
 START_TIMEOUT_S = 300.0
@@ -349,7 +374,7 @@ class _FlatParameters:
 
 def _learner_main(
     connection: Connection,
-    algorithm_class: type[IQN],
+    algorithm_class: Any,  # the model's class (IQN or a subclass): its ``load``
     model_memory: tuple[str, int],
     device: str,
     shared_name: str,
