@@ -95,6 +95,8 @@ def load_seed_library(directory: str | Path = DEFAULT_SEED_DIR) -> list[tuple[st
 
 #: Smooth parametric families and a constant (issue 25): the tuner fits their module constants, the GA edits their
 #: structure. ``LOW``/``HIGH``/``ALPHA`` are CVaR levels (tuned in [0.001, 1]), the others thresholds and widths.
+#: The families start near the constant that wins on both worlds (α about 0.25; a sigmoid from 0.1 to 0.9 plays like
+#: Ada's rule, which loses to it), so a few Optuna trials refine a good rule instead of leaving a bad one.
 _SIGMOID = (
     "def risk_alpha(s):\n    z = max(-30.0, min(30.0, {z}))\n"
     "    return max(0.0, min(1.0, LOW + (HIGH - LOW) / (1.0 + math.exp(-z))))\n"
@@ -103,26 +105,26 @@ PARAMETRIC_SEEDS: tuple[tuple[str, str], ...] = (
     ("constant", "ALPHA = 0.25\n\ndef risk_alpha(s):\n    return max(0.001, min(1.0, ALPHA))\n"),
     (
         "sigmoid_clearance",
-        "LOW = 0.1\nHIGH = 0.9\nMID = 4.0\nWIDTH = 1.5\n\n" + _SIGMOID.format(z="(min(s.min_clearance, 100.0) - MID) / WIDTH"),
+        "LOW = 0.1\nHIGH = 0.4\nMID = 4.0\nWIDTH = 1.5\n\n" + _SIGMOID.format(z="(min(s.min_clearance, 100.0) - MID) / WIDTH"),
     ),
     (
         "sigmoid_time_to_collision",
-        "LOW = 0.1\nHIGH = 0.9\nMID = 4.0\nWIDTH = 1.5\n\n"
+        "LOW = 0.1\nHIGH = 0.4\nMID = 4.0\nWIDTH = 1.5\n\n"
         + _SIGMOID.format(z="(min(s.ttc_robot, s.ttc_obstacle, 100.0) - MID) / WIDTH"),
     ),
     (
         "sigmoid_goal_distance",
-        "LOW = 0.1\nHIGH = 0.9\nMID = 4.0\nWIDTH = 1.5\nGOAL = 8.0\n\n"
+        "LOW = 0.1\nHIGH = 0.4\nMID = 4.0\nWIDTH = 1.5\nGOAL = 8.0\n\n"
         + _SIGMOID.format(z="(min(s.min_clearance, 100.0) - MID) / WIDTH + max(0.0, GOAL - s.goal_distance) / GOAL"),
     ),
     (
         "sigmoid_speed",
-        "LOW = 0.1\nHIGH = 0.9\nMID = 4.0\nSPEED = 1.0\n\n"
+        "LOW = 0.1\nHIGH = 0.4\nMID = 4.0\nSPEED = 1.0\n\n"
         + _SIGMOID.format(z="(min(s.min_clearance, 100.0) - MID * max(0.2, s.speed / SPEED)) / 1.5"),
     ),
     (
         "art_uncertainty",
-        "LOW = 0.1\nHIGH = 0.9\nMID = 20.0\nWIDTH = 5.0\n\n" + _SIGMOID.format(z="(MID - s.uncertainty) / WIDTH"),
+        "LOW = 0.15\nHIGH = 0.6\nMID = 20.0\nWIDTH = 5.0\n\n" + _SIGMOID.format(z="(MID - s.uncertainty) / WIDTH"),
     ),
 )
 
