@@ -36,6 +36,7 @@ def add_risk_search_parser(subparsers: argparse._SubParsersAction) -> argparse.A
     search.add_argument("--max-trials", type=int, default=3, help="most seeds per checkpoint and robot count")
     search.add_argument("--heldout-trials", type=int, default=4, help="seeds of the held-out re-score")
     search.add_argument("--finalists", type=int, default=3, help="evolved programs re-scored held-out")
+    search.add_argument("--max-steps", type=int, default=360, help="step cap of an episode (the test's 360)")
     proof = commands.add_parser(
         "prove", formatter_class=shown, help="the evolved program against Ada, the best constant and ART on test scenarios"
     )
@@ -61,6 +62,7 @@ def risk_search_main(args: argparse.Namespace) -> int:
         run_search(
             args.env, args.checkpoints, args.out, args.population, args.generations, args.seed, args.tuning_trials,
             args.sampler, args.target_se, args.min_trials, args.max_trials, args.heldout_trials, args.finalists,
+            max_steps=args.max_steps,
         )  # fmt: skip
     else:
         from pathlib import Path

@@ -21,6 +21,10 @@ from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_c
 from sb3_guider.common.stages import config_hash, file_digest
 
 STAGES = ("distill", "train", "safety", "evolve", "evaluate", "report")
+#: The evolve stage's search: ``ga`` (the paper's, ``guider evolve`` on one checkpoint) or ``mix`` (the low-noise
+#: search, ``guider risk-search search``: the test's mix of conditions, >= 2 checkpoints, constants tuned by Optuna,
+#: the finalists re-scored on held-out scenarios).
+EVOLVE_SEARCHES = ("ga", "mix")
 ALGORITHMS = ("iqn", "pgm_iqn", "ieqn")
 ENVS = ("maritime", "terrestrial")
 #: The shipped presets (``quick``, ``laptop``, ``paper``), inside the package so that any install finds them.
@@ -28,7 +32,24 @@ PRESET_DIR = shipped("reproduce")
 PRESET_SECTIONS: dict[str, set[str]] = {
     "distill": {"snapshots", "epochs", "behaviour", "seed"},
     "train": {"algos", "config", "timesteps", "stage_steps", "n_slots", "percentile", "checkpoint_every", "curve_every"},
-    "evolve": {"population", "generations", "trials", "max_steps", "workers", "seed", "checkpoint_seed", "compare_trials"},
+    # search: mix (the low-noise search of `guider risk-search search`) instead of the paper's GA takes the last keys
+    "evolve": {
+        "population",
+        "generations",
+        "trials",
+        "max_steps",
+        "workers",
+        "seed",
+        "checkpoint_seed",
+        "compare_trials",
+        "search",
+        "checkpoint_seeds",
+        "tuning_trials",
+        "min_trials",
+        "max_trials",
+        "heldout_trials",
+        "finalists",
+    },
     "evaluate": {"protocol", "trials", "workers", "chunk_size"},
 }
 #: Optional sections: ``safety`` distils the privileged simulator teacher into a PGM with a safety head on the
@@ -87,6 +108,14 @@ def _check_preset(data: dict[str, Any], path: Path) -> None:
     if not isinstance(algos, list) or not set(algos) <= set(ALGORITHMS) or not algos:
         raise ValueError(f"--preset {path}: train.algos must be a list drawn from {list(ALGORITHMS)}, got {algos!r}")
     data["train"]["algos"] = algos
+    search = data["evolve"].setdefault("search", "ga")
+    if search not in EVOLVE_SEARCHES:
+        raise ValueError(f"--preset {path}: evolve.search must be one of {list(EVOLVE_SEARCHES)}, got {search!r}")
+    searched = data["evolve"].get("checkpoint_seeds", seeds[:2])  # the mix search plays >= 2 training seeds
+    if search == "mix" and (not isinstance(searched, list) or len(set(searched)) < 2 or not set(searched) <= set(seeds)):
+        raise ValueError(
+            f"--preset {path}: evolve.search: mix needs checkpoint_seeds, >= 2 of the seeds {seeds}; got {searched!r}"
+        )
     if "safety" in data and "pgm_iqn" not in algos:
         raise ValueError(f"--preset {path}: the safety stage distils on PGM-IQN's states: train.algos needs pgm_iqn")
     for section, key in (("train", "config"), ("evaluate", "protocol")):
@@ -235,25 +264,17 @@ def plan(
             units.append(Unit(f"{env}/safety", "safety", argv, [behaviour], outputs, folder, out=out))
             veto = {"veto": str(folder / "pgm.pt"), "veto_threshold": float(safety.get("veto_threshold", 0.5))}
 
-        checkpoint_seed = evolve.get("checkpoint_seed", preset["seeds"][0])
-        phase1 = _run_folder(out, env, "pgm_iqn" if "pgm_iqn" in train["algos"] else "iqn", checkpoint_seed)
-        phase1_model = phase1 / "final_model.zip"
+        phase1_algo = "pgm_iqn" if "pgm_iqn" in train["algos"] else "iqn"
         folder = root / "evolve"
-        argv = ["evolve", "--env", env, "--checkpoint", str(phase1_model), "--out", str(folder)]
-        argv += _flags(
-            evolve,
-            {
-                "population": "--population",
-                "generations": "--generations",
-                "trials": "--trials",
-                "max_steps": "--max-steps",
-                "seed": "--seed",
-            },
-        )
-        argv += ["--workers", str(workers or evolve.get("workers", 1))]
-        compare = _comparison_action(env, phase1_model, folder, evolve, workers)
-        outputs = [folder / "best_risk_alpha.py", folder / "comparison.json"]
-        units.append(Unit(f"{env}/evolve", "evolve", argv, [phase1_model], outputs, folder, compare, out=out))
+        if evolve.get("search", "ga") == "mix":
+            program = folder / "winner" / "best_risk_alpha.py"
+            searched = evolve.get("checkpoint_seeds") or preset["seeds"][:2]
+            models = [_run_folder(out, env, phase1_algo, s) / "final_model.zip" for s in searched]
+            units.append(_search_unit(env, folder, program, evolve, models, out))
+        else:
+            program = folder / "best_risk_alpha.py"
+            phase1 = _run_folder(out, env, phase1_algo, evolve.get("checkpoint_seed", preset["seeds"][0]))
+            units.append(_ga_unit(env, folder, evolve, phase1 / "final_model.zip", workers, out))
 
         folder = root / "eval"
         argv = ["evaluate", "--protocol", evaluate["protocol"][env], "--out", str(folder), "--no-progress"]
@@ -276,7 +297,7 @@ def plan(
                 model = _run_folder(out, env, run, seed) / "final_model.zip"
                 kwargs: dict[str, Any] = {"checkpoint": str(model)}
                 if name == "guider":
-                    kwargs["program"] = str(root / "evolve" / "best_risk_alpha.py")
+                    kwargs["program"] = str(program)
                 if vetoed:
                     kwargs.update(veto)
                 argv += ["--method-json", json.dumps({"name": name, "kwargs": kwargs, "label": label, "seed": seed})]
@@ -295,6 +316,94 @@ def plan(
         )
     )
     return units
+
+
+def _ga_unit(env: str, folder: Path, evolve: dict[str, Any], phase1_model: Path, workers: int | None, out: Path) -> Unit:
+    """The paper's search (``guider evolve`` on one Phase-1 checkpoint), then its comparison with Ada and constants."""
+    argv = ["evolve", "--env", env, "--checkpoint", str(phase1_model), "--out", str(folder)]
+    flags = {
+        "population": "--population",
+        "generations": "--generations",
+        "trials": "--trials",
+        "max_steps": "--max-steps",
+        "seed": "--seed",
+    }
+    argv += [*_flags(evolve, flags), "--workers", str(workers or evolve.get("workers", 1))]
+    compare = _comparison_action(env, phase1_model, folder, evolve, workers)
+    outputs = [folder / "best_risk_alpha.py", folder / "comparison.json"]
+    return Unit(f"{env}/evolve", "evolve", argv, [phase1_model], outputs, folder, compare, out=out)
+
+
+def _search_unit(env: str, folder: Path, program: Path, evolve: dict[str, Any], models: list[Path], out: Path) -> Unit:
+    """The low-noise search (``guider risk-search search``) on several Phase-1 checkpoints; its held-out re-score
+    names the winner, so it needs no comparison afterwards."""
+    argv = ["risk-search", "search", "--env", env, "--checkpoints", *map(str, models), "--out", str(folder)]
+    flags = {
+        "population": "--population",
+        "generations": "--generations",
+        "seed": "--seed",
+        "tuning_trials": "--tuning-trials",
+        "min_trials": "--min-trials",
+        "max_trials": "--max-trials",
+        "heldout_trials": "--heldout-trials",
+        "finalists": "--finalists",
+        "max_steps": "--max-steps",
+    }
+    outputs = [program, folder / "search.json"]
+    return Unit(f"{env}/evolve", "evolve", argv + _flags(evolve, flags), models, outputs, folder, out=out)
+
+
+def _evolution_lines(evolve: Path, out: Path, section: dict[str, Any]) -> list[str]:
+    """The report's evolve section (the paper GA's or the low-noise search's); fills ``section`` for report.json."""
+    lines: list[str] = []
+    if (evolve / "search.json").is_file() and (evolve / "winner" / "best_risk_alpha.py").is_file():
+        lines += ["```python", (evolve / "winner" / "best_risk_alpha.py").read_text().rstrip(), "```", ""]
+        search = json.loads((evolve / "search.json").read_text())
+        section["evolution"] = {k: search.get(k) for k in ("candidates_played", "discarded_share", "search_seconds")}
+        section["finalists"] = search["finalists"]
+        lines += [_finalists_table(search), ""]
+        if (evolve / "fitness_curve.png").is_file():
+            lines += [f"![fitness per generation]({_relative(evolve / 'fitness_curve.png', out)})", ""]
+    elif (evolve / "best_risk_alpha.py").is_file():
+        lines += ["```python", (evolve / "best_risk_alpha.py").read_text().rstrip(), "```", ""]
+        if (evolve / "report.json").is_file():
+            evo = json.loads((evolve / "report.json").read_text())
+            section["evolution"] = {k: evo.get(k) for k in ("best", "discarded_share")}
+            lines += [
+                f"Discarded by validation: {100 * float(evo.get('discarded_share') or 0.0):.1f} % (paper: 3.5 %).",
+                "",
+            ]
+        if (evolve / "comparison.md").is_file():
+            section["comparison"] = json.loads((evolve / "comparison.json").read_text())
+            lines += [(evolve / "comparison.md").read_text().rstrip(), ""]
+        if (evolve / "fitness.png").is_file():
+            lines += [f"![fitness per generation]({_relative(evolve / 'fitness.png', out)})", ""]
+    else:
+        lines += ["(evolve stage not run)", ""]
+    return lines
+
+
+def _finalists_table(search: dict[str, Any]) -> str:
+    """The low-noise search's held-out re-score: every finalist against Ada's rule, paired on the same episodes."""
+    finals = search["finalists"]
+    paired = finals.get("paired_vs_reference", {})
+    rows = [
+        f"Low-noise search: {search['candidates_played']} candidates played in {search['search_seconds']:.0f} s, "
+        f"{100 * float(search.get('discarded_share') or 0.0):.1f} % discarded; winner of the held-out re-score: "
+        f"**{finals['winner']}**.",
+        "",
+        "| finalist | search F | held-out F ± SE | TSR | CR | vs Ada: mean [95 % CI] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for final in finals["finalists"]:
+        held, vs = final["heldout"], paired.get(final["name"])
+        found = "–" if final["search_fitness"] is None else f"{final['search_fitness']:.3f}"
+        versus = "reference" if vs is None else f"{vs['mean']:+.3f} [{vs['low']:+.3f}, {vs['high']:+.3f}]"
+        rows.append(
+            f"| {final['name']} | {found} | {held['fitness']:.3f} ± {held['se']:.3f} | {100 * held['tsr']:.1f}% "
+            f"| {100 * held['cr']:.1f}% | {versus} |"
+        )
+    return "\n".join(rows)
 
 
 def _flags(section: dict[str, Any], names: dict[str, str]) -> list[str]:
@@ -451,24 +560,8 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
         else:
             lines += ["(train stage not run)", ""]
 
-        evolve = root / "evolve"
         lines += ["### Evolved risk function (Table 2 style)", ""]
-        if (evolve / "best_risk_alpha.py").is_file():
-            lines += ["```python", (evolve / "best_risk_alpha.py").read_text().rstrip(), "```", ""]
-            if (evolve / "report.json").is_file():
-                evo = json.loads((evolve / "report.json").read_text())
-                section["evolution"] = {k: evo.get(k) for k in ("best", "discarded_share")}
-                lines += [
-                    f"Discarded by validation: {100 * float(evo.get('discarded_share') or 0.0):.1f} % (paper: 3.5 %).",
-                    "",
-                ]
-            if (evolve / "comparison.md").is_file():
-                section["comparison"] = json.loads((evolve / "comparison.json").read_text())
-                lines += [(evolve / "comparison.md").read_text().rstrip(), ""]
-            if (evolve / "fitness.png").is_file():
-                lines += [f"![fitness per generation]({_relative(evolve / 'fitness.png', out)})", ""]
-        else:
-            lines += ["(evolve stage not run)", ""]
+        lines += _evolution_lines(root / "evolve", out, section)
 
         lines += ["### Table 3: this run", ""]
         table = root / "eval" / "table.md"

@@ -689,6 +689,7 @@ def run_search(
     heldout_trials: int = 4,
     finalists: int = 3,
     progress: Callable[[str], None] | None = print,
+    max_steps: int = 360,
 ) -> dict[str, Any]:
     """
     The whole search: pilot (measured noise chooses the episodes), GA over structure with tuned constants, held-out
@@ -708,6 +709,7 @@ def run_search(
     :param heldout_trials: Seeds per (checkpoint, robot count) of the held-out re-score.
     :param finalists: Evolved programs re-scored (besides Ada's rule and the best constant).
     :param progress: Where progress lines go.
+    :param max_steps: Step cap of every episode (the test's 360; shorter only for smoke runs).
     """
     from pathlib import Path
 
@@ -729,7 +731,7 @@ def run_search(
     if pilot_path.exists():
         noise = json.loads(pilot_path.read_text())
     else:
-        pilot = EpisodeRunner(checkpoints, ScenarioSet(world, min_trials))
+        pilot = EpisodeRunner(checkpoints, ScenarioSet(world, min_trials, max_steps=max_steps))
         ada = pilot.run(lambda: AdaRisk())
         constant = pilot.run(lambda: ConstantRisk(0.25))
         diff = ada.scores - constant.scores
@@ -751,7 +753,7 @@ def run_search(
         pilot_path.write_text(json.dumps(noise, indent=2))
     say(f"noise: {noise}")
     validator = CachedValidator(workers=1)
-    runner = EpisodeRunner(checkpoints, ScenarioSet(world, int(noise["trials_per_condition"])))
+    runner = EpisodeRunner(checkpoints, ScenarioSet(world, int(noise["trials_per_condition"]), max_steps=max_steps))
     tuner = ConstantTuner(runner, tuning_trials, sampler, seed, validator, max_constants=5)
     fitness = MixFitness(runner, tuner, cache=str(folder / "behaviours.jsonl"))
     config = EvolutionConfig(population=population, generations=generations, elites=1, seed=seed)
@@ -793,7 +795,7 @@ def run_search(
     if constants:
         chosen["best-constant"] = (constants[0].source, constants[0].fitness)
     chosen["ada"] = (ADA_PROGRAM, None)
-    heldout = EpisodeRunner(checkpoints, ScenarioSet(world, heldout_trials, block=HELDOUT_BLOCK))
+    heldout = EpisodeRunner(checkpoints, ScenarioSet(world, heldout_trials, block=HELDOUT_BLOCK, max_steps=max_steps))
     finals = rescore_finalists(chosen, heldout, reference="ada")
     total_seconds = time.perf_counter() - started
     winner = dict(chosen)[finals["winner"]][0]

@@ -201,6 +201,9 @@ def test_a_stage_whose_inputs_are_missing_names_what_to_run_first(tmp_path, caps
         ({"train": {"batch": 3}}, "unknown key(s) ['batch'] in 'train'"),
         ({"evaluate": {"protocol": {"maritime": "missing.yml"}}}, "does not exist"),
         ({"evaluate": {"protocol": {"mars": "x.yml"}}}, "must map environments"),
+        ({"evolve": {"search": "random"}}, "evolve.search must be one of ['ga', 'mix']"),
+        ({"evolve": {"search": "mix"}}, "evolve.search: mix needs checkpoint_seeds, >= 2 of the seeds [0]"),
+        ({"seeds": [0, 1], "evolve": {"search": "mix", "checkpoint_seeds": [0, 3]}}, ">= 2 of the seeds [0, 1]"),
     ],
 )
 def test_bad_presets_are_rejected_with_the_problem_named(tmp_path, changes, message):
@@ -427,3 +430,33 @@ def test_a_changed_safety_unit_starts_from_the_old_rounds_and_an_evaluation_does
     assert not (tmp_path / "safety" / "stages.json.lock").exists()
     # an evaluation without results.jsonl starts empty
     assert not (tmp_path / "evaluate").exists() or not any((tmp_path / "evaluate").iterdir())
+
+
+MIX_SEARCH = {
+    "search": "mix", "population": 2, "generations": 1, "tuning_trials": 1, "min_trials": 1, "max_trials": 1,
+    "heldout_trials": 1, "finalists": 1, "max_steps": 20,
+}  # fmt: skip
+
+
+def test_the_mix_search_replaces_the_paper_ga_and_guider_deploys_its_winner(tmp_path, capsys):
+    preset = _preset(tmp_path, seeds=[0, 1], evolve=MIX_SEARCH)
+    checked, _ = load_reproduce_preset(str(preset))
+    units = {unit.key: unit for unit in plan(checked, tmp_path / "run", ["maritime"], [0, 1], None)}
+    search = units["maritime/evolve"]
+    runs = tmp_path / "run" / "maritime" / "train"
+    assert search.argv[:2] == ["risk-search", "search"]
+    assert search.inputs == [runs / f"pgm_iqn_s{seed}" / "final_model.zip" for seed in (0, 1)]  # two training seeds
+    assert search.argv[search.argv.index("--tuning-trials") + 1] == "1" and "--workers" not in search.argv
+    code, _, err = _reproduce(preset, tmp_path / "run", capsys, "--seeds", "0", "1")
+    assert code == 0, err
+    folder = tmp_path / "run" / "maritime" / "evolve"
+    winner = (folder / "winner" / "best_risk_alpha.py").read_text()
+    summary = json.loads((folder / "search.json").read_text())
+    assert summary["finalists"]["winner"] in {f["name"] for f in summary["finalists"]["finalists"]}
+    assert summary["noise"]["episodes_used"] == 2 * 10  # two checkpoints x robots 3-12 x one seed
+    results = (tmp_path / "run" / "maritime" / "eval" / "results.jsonl").read_text()
+    records = [json.loads(line) for line in results.splitlines()]
+    guider = [r["method"] for r in records if r["method"]["label"] == "GUIDER"]
+    assert guider and all(m["kwargs"]["program"] == str(folder / "winner" / "best_risk_alpha.py") for m in guider)
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "Low-noise search: " in report and winner.splitlines()[-1].strip() in report

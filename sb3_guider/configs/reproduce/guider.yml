@@ -3,8 +3,9 @@
 # labels the states of the first seed's PGM-IQN policy in DAgger rounds (guider distill --teacher simulator); the
 # PGM's safety head learns which actions lead to an unavoidable collision, and GUIDER deploys its collision veto
 # (an action whose predicted probability exceeds veto_threshold is taken out of the argmax). Table 3 then also has
-# GUIDER (w/o veto), IQN + veto and Ada-IQN + veto. Everything else is the paper preset's, so the two tables stand
-# side by side. Run it in pieces like the paper preset, e.g.
+# GUIDER (w/o veto), IQN + veto and Ada-IQN + veto. Phase 2 is the low-noise search (evolve.search: mix): the
+# test's mix of conditions, two Phase-1 checkpoints, constants tuned by Optuna, finalists re-scored held-out.
+# Everything else is the paper preset's, so the two tables stand side by side. Run it in pieces like the paper preset, e.g.
 #   guider reproduce --preset guider --env maritime --stages distill train --seeds 0 1
 #   guider reproduce --preset guider --env maritime --stages safety evolve evaluate report
 name: guider
@@ -31,15 +32,18 @@ safety:
   seed: 0
   checkpoint_seed: 0       # whose PGM-IQN states are labelled
   veto_threshold: 0.5
-evolve:
-  population: 10
-  generations: 10
-  trials: 20
+evolve:                    # the low-noise search (guider risk-search search), not the paper's GA on one checkpoint
+  search: mix
+  checkpoint_seeds: [0, 1] # whose PGM-IQN plays every candidate (common random numbers across both)
+  population: 8            # the constant, Ada's rule, five smooth families, then the hand-written seeds
+  generations: 3
+  tuning_trials: 3         # Optuna (TPE) trials over each candidate's constants
+  min_trials: 3            # seeds per (checkpoint, robot count): 2 x 10 x 3 = 60 episodes per candidate
+  max_trials: 3
+  heldout_trials: 6        # the finalists' re-score on fresh scenarios: 120 episodes each
+  finalists: 3
   max_steps: 360
-  workers: 2
   seed: 0
-  checkpoint_seed: 0
-  compare_trials: 50
 evaluate:
   protocol: {maritime: ../eval/maritime.yml, terrestrial: ../eval/terrestrial.yml}
   trials: 100
