@@ -22,6 +22,7 @@ and then nothing is copied.
 from __future__ import annotations
 
 import gzip
+import json
 import os
 import shutil
 from pathlib import Path
@@ -38,6 +39,8 @@ MODEL_NAME = "final_model.zip"
 LEFT_OUT_NAMES = frozenset({"results.json"})
 #: An evaluation's finished units (:data:`sb3_guider.evaluation.RESULTS_FILE`), collected as parts.
 RESULTS_NAME = "results.jsonl"
+#: The run's stages log (merged, not replaced, by a layered restore).
+STAGES_NAME = "stages.json"
 #: Suffix of the folder that holds a file's gzipped parts (``results.jsonl.parts/0000.jsonl.gz``, ...).
 PARTS_SUFFIX = ".parts"
 #: Lines per gzipped part.
@@ -172,7 +175,7 @@ def _contents(path: Path) -> bytes:
     return unpack_parts(path) if path.is_dir() else path.read_bytes()
 
 
-def restore_run(report: str | os.PathLike[str], run: str | os.PathLike[str]) -> int:
+def restore_run(report: str | os.PathLike[str], run: str | os.PathLike[str], over: bool = False) -> int:
     """
     Put the report folder ``report`` (written by :func:`collect_run`) back into the run folder ``run``.
 
@@ -182,29 +185,45 @@ def restore_run(report: str | os.PathLike[str], run: str | os.PathLike[str]) -> 
 
     :param report: The report folder (``reports/NAME``).
     :param run: The run folder, created if needed.
+    :param over: ``report`` records a run that went on from the one ``run`` holds (``reports/guider`` over
+        ``reports/paper``): its files replace the run's, but nothing finished is dropped: each ``results.jsonl`` gets
+        the report's units it lacks appended, and ``stages.json`` keeps its entries, the report's added or replacing.
     :return: The number of files written (0: everything was already there).
     :raises NotADirectoryError: ``report`` is not a folder.
     :raises RestoreConflict: A :class:`FileExistsError` naming every file of ``run`` that exists with other contents
-        (nothing is copied then).
+        (nothing is copied then); never with ``over``.
     """
     source, target = Path(report), Path(run)
     if not source.is_dir():
         raise NotADirectoryError(f"{source}: no such folder")
     plan = _restore_plan(source, target)
     conflicts = [str(d) for p, d in plan if d.is_file() and d.read_bytes() != _contents(p)]
-    if conflicts:
+    if conflicts and not over:
         raise RestoreConflict(f"files of {target} differ from {source}, nothing copied: {conflicts}", conflicts)
     written = 0
     for path, destination in plan:
+        contents = _contents(path)
         if destination.is_file():
-            continue  # the same contents
+            if str(destination) in conflicts:
+                contents = _layered(destination, contents)
+            if destination.read_bytes() == contents:
+                continue  # the same contents (or laid over before)
         destination.parent.mkdir(parents=True, exist_ok=True)
-        if path.is_dir():
-            destination.write_bytes(unpack_parts(path))
-        else:
-            shutil.copyfile(path, destination)
+        destination.write_bytes(contents)
         written += 1
     return written
+
+
+def _layered(existing: Path, contents: bytes) -> bytes:
+    """What a file of the run becomes under a report that went on from it (see :func:`restore_run`'s ``over``)."""
+    if existing.name == RESULTS_NAME:  # finished units: the run's, then those only the report has
+        have = set(existing.read_bytes().splitlines())
+        added = [line for line in contents.splitlines() if line not in have]
+        return existing.read_bytes() + b"".join(line + b"\n" for line in added)
+    if existing.name == STAGES_NAME:
+        entries = {**json.loads(existing.read_text()), **json.loads(contents)}
+        return json.dumps(entries, indent=2).encode()
+    return contents
 
 
 def restorable_files(report: str | os.PathLike[str]) -> list[Path]:

@@ -460,3 +460,27 @@ def test_the_mix_search_replaces_the_paper_ga_and_guider_deploys_its_winner(tmp_
     assert guider and all(m["kwargs"]["program"] == str(folder / "winner" / "best_risk_alpha.py") for m in guider)
     report = (tmp_path / "run" / "report.md").read_text()
     assert "Low-noise search: " in report and winner.splitlines()[-1].strip() in report
+
+
+def test_a_report_that_went_on_from_another_is_laid_over_it_without_dropping_finished_work(tmp_path, capsys):
+    base, later, run = tmp_path / "paper", tmp_path / "guider", tmp_path / "run"
+    for report, units, stages, table in (
+        (base, ['{"key": "iqn"}', '{"key": "guider-old"}'], {"train": {"hash": "a"}, "evolve": {"hash": "b"}}, "old"),
+        (later, ['{"key": "guider-new"}', '{"key": "iqn"}'], {"evolve": {"hash": "c"}, "safety": {"hash": "d"}}, "new"),
+    ):
+        made = tmp_path / f"{report.name}_run"
+        (made / "maritime" / "eval").mkdir(parents=True)
+        (made / "maritime" / "eval" / "table.md").write_text(table)
+        (made / "stages.json").write_text(json.dumps(stages))
+        (made / "maritime" / "eval" / "results.jsonl").write_text("".join(f"{unit}\n" for unit in units))
+        collect_run(made, report)
+    assert main(["restore", str(base), str(run)]) == 0
+    assert main(["restore", str(later), str(run)]) == 2  # a conflict without --over, nothing copied
+    assert "--over" in _one_line_error(capsys, "restore") and (run / "maritime" / "eval" / "table.md").read_text() == "old"
+    assert main(["restore", str(later), str(run), "--over"]) == 0
+    assert (run / "maritime" / "eval" / "table.md").read_text() == "new"
+    results = (run / "maritime" / "eval" / "results.jsonl").read_text().splitlines()
+    assert results == ['{"key": "iqn"}', '{"key": "guider-old"}', '{"key": "guider-new"}']  # every unit, once
+    stages = json.loads((run / "stages.json").read_text())
+    assert stages == {"train": {"hash": "a"}, "evolve": {"hash": "c"}, "safety": {"hash": "d"}}
+    assert restore_run(later, run, over=True) == 0  # laid over once, then the same contents
