@@ -36,11 +36,11 @@ evolve:                    # the low-noise search (guider risk-search search), n
   search: mix
   checkpoint_seeds: [0, 1] # whose PGM-IQN plays every candidate (common random numbers across both)
   population: 8            # the constant, Ada's rule, five smooth families, then the hand-written seeds
-  generations: 4
-  tuning_trials: 4         # Optuna (TPE) trials over each candidate's constants
+  generations: 2           # the library, then one generation of offspring (each candidate costs about a minute)
+  tuning_trials: 3         # Optuna (TPE) trials over each candidate's constants
   min_trials: 4            # seeds per (checkpoint, robot count): 2 x 10 x 4 = 80 episodes per candidate
   max_trials: 4
-  heldout_trials: 10       # the finalists' re-score on fresh scenarios: 200 episodes each
+  heldout_trials: 6        # the finalists' re-score on fresh scenarios: 120 episodes each
   finalists: 3
   max_steps: 360
   seed: 0
