@@ -530,16 +530,17 @@ def write_reproduce_report(out: Path, envs: Sequence[str]) -> dict[str, Any]:
 
         safety = root / "safety" / "validation.json"
         if safety.is_file():  # the privileged distillation of a preset with a safety section
-            report = json.loads(safety.read_text())
-            section["safety_validation"] = report
-            head = report["safety"]
+            safety_validation = json.loads(safety.read_text())  # (`report` is report.json)
+            section["safety_validation"] = safety_validation
+            head = safety_validation["safety"]
             lines += [
                 "### Safety head (simulator teacher, held-out states of the last DAgger round)",
                 "",
                 f"{head['n_states']} states, {100 * head['positive_rate']:.2f} % of the (state, action) pairs lead to "
                 f"an unavoidable collision; AUC {head['auc']:.3f}, Brier {head['brier']:.4f}, precision "
                 f"{head['precision']:.3f} / recall {head['recall']:.3f} at the veto threshold {head['threshold']}; "
-                f"fine head coverage {100 * report['fine_coverage']:.1f} % / accuracy {100 * report['fine_accuracy']:.1f} %.",
+                f"fine head coverage {100 * safety_validation['fine_coverage']:.1f} % / accuracy "
+                f"{100 * safety_validation['fine_accuracy']:.1f} %.",
                 "",
             ]
         groups, unfinished = _training_curves(root / "train")

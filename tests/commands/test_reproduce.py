@@ -484,3 +484,17 @@ def test_a_report_that_went_on_from_another_is_laid_over_it_without_dropping_fin
     stages = json.loads((run / "stages.json").read_text())
     assert stages == {"train": {"hash": "a"}, "evolve": {"hash": "c"}, "safety": {"hash": "d"}}
     assert restore_run(later, run, over=True) == 0  # laid over once, then the same contents
+
+
+def test_the_report_of_a_run_with_a_safety_stage_is_written_with_its_validation(tmp_path):
+    from sb3_guider.experiments.reproduction import write_reproduce_report
+
+    safety = tmp_path / "maritime" / "safety"
+    safety.mkdir(parents=True)
+    head = {"n_states": 900, "positive_rate": 0.004, "auc": 0.99, "brier": 0.003, "precision": 0.5, "recall": 0.66}
+    validation = {"safety": {**head, "threshold": 0.5}, "fine_coverage": 0.887, "fine_accuracy": 0.956}
+    (safety / "validation.json").write_text(json.dumps(validation))
+    data = write_reproduce_report(tmp_path, ["maritime"])
+    assert data["maritime"]["safety_validation"] == validation
+    assert json.loads((tmp_path / "report.json").read_text())["maritime"]["safety_validation"] == validation
+    assert "AUC 0.990" in (tmp_path / "report.md").read_text()
