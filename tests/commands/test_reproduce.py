@@ -331,7 +331,7 @@ def test_guider_collect_and_restore_document_their_arguments(capsys):
             main([command, "--help"])
         texts[command] = capsys.readouterr().out
     assert all(word in texts["collect"] for word in ("RUN", "REPORT_DIR", "--models", "(default: False)"))
-    assert "usage: guider restore [-h] REPORT_DIR RUN" in texts["restore"]
+    assert "usage: guider restore [-h] [--over] REPORT_DIR RUN" in texts["restore"] and "lay it on top" in texts["restore"]
 
 
 def test_readme_table3_puts_the_paper_beside_the_run_and_gives_tsr_per_seed(tmp_path):
