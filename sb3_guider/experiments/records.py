@@ -196,17 +196,17 @@ def restore_run(report: str | os.PathLike[str], run: str | os.PathLike[str], ove
     source, target = Path(report), Path(run)
     if not source.is_dir():
         raise NotADirectoryError(f"{source}: no such folder")
-    plan = _restore_plan(source, target)
-    conflicts = [str(d) for p, d in plan if d.is_file() and d.read_bytes() != _contents(p)]
+    wanted = [(destination, _contents(path)) for path, destination in _restore_plan(source, target)]
+    existing = {d: d.read_bytes() for d, _ in wanted if d.is_file()}
+    conflicts = [str(d) for d, contents in wanted if d in existing and existing[d] != contents]
     if conflicts and not over:
         raise RestoreConflict(f"files of {target} differ from {source}, nothing copied: {conflicts}", conflicts)
     written = 0
-    for path, destination in plan:
-        contents = _contents(path)
-        if destination.is_file():
-            if str(destination) in conflicts:
-                contents = _layered(destination, contents)
-            if destination.read_bytes() == contents:
+    for destination, contents in wanted:
+        if destination in existing:
+            if existing[destination] != contents:
+                contents = _layered(destination, existing[destination], contents)
+            if existing[destination] == contents:
                 continue  # the same contents (or laid over before)
         destination.parent.mkdir(parents=True, exist_ok=True)
         destination.write_bytes(contents)
@@ -214,15 +214,14 @@ def restore_run(report: str | os.PathLike[str], run: str | os.PathLike[str], ove
     return written
 
 
-def _layered(existing: Path, contents: bytes) -> bytes:
-    """What a file of the run becomes under a report that went on from it (see :func:`restore_run`'s ``over``)."""
-    if existing.name == RESULTS_NAME:  # finished units: the run's, then those only the report has
-        have = set(existing.read_bytes().splitlines())
-        added = [line for line in contents.splitlines() if line not in have]
-        return existing.read_bytes() + b"".join(line + b"\n" for line in added)
-    if existing.name == STAGES_NAME:
-        entries = {**json.loads(existing.read_text()), **json.loads(contents)}
-        return json.dumps(entries, indent=2).encode()
+def _layered(path: Path, existing: bytes, contents: bytes) -> bytes:
+    """What the run's file ``path`` (now ``existing``) becomes under a report that went on from it (see
+    :func:`restore_run`'s ``over``)."""
+    if path.name == RESULTS_NAME:  # finished units: the run's, then those only the report has
+        have = set(existing.splitlines())
+        return existing + b"".join(line + b"\n" for line in contents.splitlines() if line not in have)
+    if path.name == STAGES_NAME:
+        return json.dumps({**json.loads(existing), **json.loads(contents)}, indent=2).encode()
     return contents
 
 

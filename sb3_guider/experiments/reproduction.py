@@ -111,11 +111,12 @@ def _check_preset(data: dict[str, Any], path: Path) -> None:
     search = data["evolve"].setdefault("search", "ga")
     if search not in EVOLVE_SEARCHES:
         raise ValueError(f"--preset {path}: evolve.search must be one of {list(EVOLVE_SEARCHES)}, got {search!r}")
-    searched = data["evolve"].get("checkpoint_seeds", seeds[:2])  # the mix search plays >= 2 training seeds
-    if search == "mix" and (not isinstance(searched, list) or len(set(searched)) < 2 or not set(searched) <= set(seeds)):
-        raise ValueError(
-            f"--preset {path}: evolve.search: mix needs checkpoint_seeds, >= 2 of the seeds {seeds}; got {searched!r}"
-        )
+    if search == "mix":  # the search plays >= 2 training seeds, by default the first two
+        searched = data["evolve"].setdefault("checkpoint_seeds", seeds[:2])
+        if not isinstance(searched, list) or len(set(searched)) < 2 or not set(searched) <= set(seeds):
+            raise ValueError(
+                f"--preset {path}: evolve.search: mix needs checkpoint_seeds, >= 2 of the seeds {seeds}; got {searched!r}"
+            )
     if "safety" in data and "pgm_iqn" not in algos:
         raise ValueError(f"--preset {path}: the safety stage distils on PGM-IQN's states: train.algos needs pgm_iqn")
     for section, key in (("train", "config"), ("evaluate", "protocol")):
@@ -266,10 +267,9 @@ def plan(
 
         phase1_algo = "pgm_iqn" if "pgm_iqn" in train["algos"] else "iqn"
         folder = root / "evolve"
-        if evolve.get("search", "ga") == "mix":
+        if evolve["search"] == "mix":
             program = folder / "winner" / "best_risk_alpha.py"
-            searched = evolve.get("checkpoint_seeds") or preset["seeds"][:2]
-            models = [_run_folder(out, env, phase1_algo, s) / "final_model.zip" for s in searched]
+            models = [_run_folder(out, env, phase1_algo, s) / "final_model.zip" for s in evolve["checkpoint_seeds"]]
             units.append(_search_unit(env, folder, program, evolve, models, out))
         else:
             program = folder / "best_risk_alpha.py"

@@ -45,7 +45,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import set_random_seed
 
 
-class IQN(Protocol):
+class LearnedModel(Protocol):
     """What the learner reads and sets of the IQN model whose updates it runs (a protocol, so that this module, which
     :mod:`sb3_guider.iqn.fast.updates` imports, does not import :class:`~sb3_guider.iqn.IQN` back)."""
 
@@ -116,7 +116,7 @@ def _put(arrays: BufferArrays, rows: np.ndarray, values: BufferArrays) -> None:
             arrays[name][rows] = value
 
 
-def _parameters(model: IQN) -> list[th.nn.Parameter]:
+def _parameters(model: LearnedModel) -> list[th.nn.Parameter]:
     """The parameters that acting reads: the online network's."""
     return list(model.quantile_net.parameters())
 
@@ -129,7 +129,7 @@ class LearnerProcess:
     :param n_threads: Torch threads of the learner process
     """
 
-    def __init__(self, model: IQN, n_threads: int = 1) -> None:
+    def __init__(self, model: LearnedModel, n_threads: int = 1) -> None:
         buffer = model.replay_buffer
         if buffer is None:
             raise ValueError("the model has no replay buffer")
@@ -231,14 +231,14 @@ class LearnerProcess:
         self._synced = (buffer.pos, buffer.full)
         return {"rows": rows, "values": _take(self._arrays, rows), "pos": buffer.pos, "full": buffer.full}
 
-    def _target_updates(self, model: IQN) -> int:
+    def _target_updates(self, model: LearnedModel) -> int:
         """The target-network updates ``model._on_step`` did since the last request: the learner does them next."""
         period = max(model.target_update_interval // model.n_envs, 1)  # (as IQN._on_step counts)
         n_updates = model._n_calls // period - self._n_calls // period
         self._n_calls = model._n_calls
         return n_updates
 
-    def _receive_round(self, model: IQN) -> None:
+    def _receive_round(self, model: LearnedModel) -> None:
         """Wait for the oldest round in flight: its log values go to ``model.logger``, its parameters to the policy."""
         values, excluded, n_updates, slot = self._receive("trained", ROUND_TIMEOUT_S)
         self._n_in_flight -= 1
@@ -249,12 +249,12 @@ class LearnerProcess:
             for parameter, chunk in zip(self._parameters, self._slots[slot].split(self._sizes), strict=True):
                 parameter.copy_(chunk.view_as(parameter))
 
-    def wait(self, model: IQN) -> None:
+    def wait(self, model: LearnedModel) -> None:
         """Wait for every round in flight (the policy then has the learner's newest parameters)."""
         while self._n_in_flight > 0:
             self._receive_round(model)
 
-    def update(self, model: IQN, gradient_steps: int, batch_size: int) -> None:
+    def update(self, model: LearnedModel, gradient_steps: int, batch_size: int) -> None:
         """Send ``gradient_steps`` updates of ``batch_size``, then wait for the round before it, if any."""
         assert model.replay_buffer is not None
         request = {
@@ -272,7 +272,7 @@ class LearnerProcess:
         while self._n_in_flight > 1:
             self._receive_round(model)
 
-    def sync(self, model: IQN) -> None:
+    def sync(self, model: LearnedModel) -> None:
         """Bring the learner's whole state into ``model``: networks, optimizer, target updates not yet done."""
         self.wait(model)
         self._send("state", {"target_updates": self._target_updates(model)})
@@ -318,7 +318,7 @@ class _FlatParameters:
     :param model: The learner's replica; its ``policy.optimizer`` is replaced by the flat one
     """
 
-    def __init__(self, model: IQN) -> None:
+    def __init__(self, model: LearnedModel) -> None:
         self.original = model.policy.optimizer
         self.parameters = _parameters(model)
         self.slices = []
@@ -344,7 +344,7 @@ class _FlatParameters:
         model.policy.optimizer = self.optimizer
 
     @staticmethod
-    def applies(model: IQN) -> bool:
+    def applies(model: LearnedModel) -> bool:
         if model._compiled_update_state(model._explicit_passes()) is not None:
             return False  # the compiled update clips and steps Adam itself, on the per-parameter layout
         optimizer = model.policy.optimizer
