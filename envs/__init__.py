@@ -19,7 +19,15 @@ from guider_envs.config import (
     resolve_world,
     reward_preset,
 )
-from guider_envs.curriculum import Curriculum, CurriculumStage, paper_curriculum, reference_curriculum
+from guider_envs.curriculum import (
+    CURRICULA,
+    Curriculum,
+    CurriculumStage,
+    dense_curriculum,
+    named_curriculum,
+    paper_curriculum,
+    reference_curriculum,
+)
 from guider_envs.observation import DEFAULT_LAYOUT, ObservationLayout, Situation, decode_situation, min_clearance
 from guider_envs.scenario import Scenario, ScenarioError, generate_scenario
 from guider_envs.world import N_ACTIONS, BatchedWorld, StepResult
@@ -33,6 +41,7 @@ __all__ = [
     "REWARD_PRESETS",
     "TERRESTRIAL_PHYSICS",
     "WORLD_PHYSICS",
+    "CURRICULA",
     "BatchedWorld",
     "Curriculum",
     "CurriculumStage",
@@ -48,8 +57,10 @@ __all__ = [
     "SpawnRules",
     "StepResult",
     "decode_situation",
+    "dense_curriculum",
     "generate_scenario",
     "min_clearance",
+    "named_curriculum",
     "paper_curriculum",
     "reference_curriculum",
     "resolve_world",

@@ -82,6 +82,50 @@ def paper_curriculum(currents: bool = True, stage_steps: int = 500_000, seed: in
     )
 
 
+#: The test protocols' densest conditions (3-12 robots, 6 obstacles, 6 vortices, 40 m): the robot count of the dense
+#: stage is 10, the largest whose worlds fill 21 slots with one padding slot (12 robots would leave 9 of 21 idle).
+DENSE_STAGE = (10, 6, 6, 40.0)
+
+
+def dense_curriculum(currents: bool = True, stage_steps: int = 375_000, seed: int | None = None) -> Curriculum:
+    """
+    The paper's three stages (:func:`paper_curriculum`) and a fourth at the test's densest conditions: 10 robots,
+    6 obstacles, 6 vortices (0 without currents), 40 m. Four stages of the default 375,000 joint world steps keep the
+    paper's 1.5 M budget.
+    """
+    stages = paper_curriculum(currents, stage_steps, seed).stages
+    robots, obstacles, vortices, distance = DENSE_STAGE
+    scenario = ScenarioConfig(
+        n_robots=robots, n_obstacles=obstacles, n_vortices=vortices if currents else 0, min_start_goal=distance, seed=seed
+    )
+    return Curriculum([*stages, CurriculumStage(len(stages) * stage_steps, scenario)])
+
+
+#: Curricula by name: what ``guider train``'s ``curriculum`` preset key and the zoo's ``env_kwargs`` accept.
+CURRICULA = ("paper", "dense", "reference")
+
+
+def named_curriculum(name: str, currents: bool, stage_steps: int | None = None) -> Curriculum:
+    """
+    A curriculum by name (:data:`CURRICULA`).
+
+    :param name: ``"paper"``, ``"dense"`` or ``"reference"`` (Lin et al.'s six stages: vortices, so currents only).
+    :param currents: Whether the world has currents (the paper and dense stages then have vortices).
+    :param stage_steps: Joint world steps per stage (paper: 500,000, dense: 375,000 by default; not for reference).
+    """
+    if name == "paper":
+        return paper_curriculum(currents, 500_000 if stage_steps is None else stage_steps)
+    if name == "dense":
+        return dense_curriculum(currents, 375_000 if stage_steps is None else stage_steps)
+    if name == "reference":
+        if stage_steps is not None:
+            raise ValueError("the reference curriculum has its own 1 M-step stages: stage_steps does not apply to it")
+        if not currents:
+            raise ValueError("the reference curriculum has vortices, so it needs a world with currents (Maritime)")
+        return reference_curriculum()
+    raise ValueError(f"unknown curriculum {name!r}; choose one of {', '.join(CURRICULA)}")
+
+
 def reference_curriculum(seed: int | None = None) -> Curriculum:
     """The reference code's six 1 M-step stages (robots 3/5/7..., vortices 4/6/8..., obstacles 0/0/0/6/8/10)."""
     rows = [(3, 0, 4, 30.0), (5, 0, 6, 35.0), (7, 0, 8, 40.0), (7, 6, 8, 40.0), (7, 8, 8, 40.0), (7, 10, 8, 40.0)]

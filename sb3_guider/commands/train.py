@@ -39,8 +39,11 @@ checkpoint, and a checkpoint taken after the step's transitions are stored (not 
 ``DIR/run.json`` records the run's configuration, and resuming with a different one is refused.
 
 Presets (``--config``, ``zoo_configs/train/*.yml``): a flat YAML mapping of the algorithm's constructor arguments,
-plus the run keys ``n_timesteps``, ``n_slots`` and ``stage_steps`` (command-line flags override them). Unknown keys
-are an error before anything is built.
+plus the run keys ``n_timesteps``, ``n_slots`` and ``stage_steps`` (command-line flags override them) and two
+schedule keys: ``curriculum`` (``paper``, the default, or ``dense``: a fourth stage at the test's densest conditions,
+10 robots / 6 obstacles / 6 vortices; give ``stage_steps: 375000`` to keep the paper's 1.5 M joint world steps) and
+``target_update_joint_steps`` (copy the target network every N joint world steps, the reference code's unit, instead
+of every ``target_update_interval`` transitions). Unknown keys are an error before anything is built.
 """
 
 from __future__ import annotations

@@ -33,6 +33,11 @@ RUN_KEYS = ("n_timesteps", "n_slots", "stage_steps")
 #: Constructor arguments the command sets itself (a preset may not).
 RESERVED_KEYS = ("policy", "env", "replay_buffer_class", "tensorboard_log", "seed", "device", "_init_setup_model")
 RUN_DEFAULTS = {"n_slots": 21, "stage_steps": 500_000}
+#: Preset keys of the training schedule (absent: the paper's curriculum, the target copied every
+#: ``target_update_interval`` transitions). They enter ``run.json`` only when set, so earlier runs resume as before.
+SCHEDULE_KEYS = ("curriculum", "target_update_joint_steps")
+#: The curricula ``guider train`` runs (``stage_steps`` joint world steps per stage).
+TRAIN_CURRICULA = ("paper", "dense")
 CHECKPOINT = re.compile(r"rl_model_(\d+)_steps\.zip$")
 
 
@@ -135,13 +140,18 @@ def load_preset(path: str | os.PathLike[str] | None, algo: str) -> tuple[dict[st
     file = resolve_config(os.fspath(path), "train", "--config")  # a path, or a shipped name (quick, iqn_maritime)
     data = read_yaml_mapping(file, f"--config {file}")
     parameters = inspect.signature(algorithm_class(algo).__init__).parameters
-    allowed = (set(parameters) - {"self", *RESERVED_KEYS}) | set(RUN_KEYS)
+    allowed = (set(parameters) - {"self", *RESERVED_KEYS}) | set(RUN_KEYS) | set(SCHEDULE_KEYS)
     check_keys(f"--config {file} ({algo})", data, allowed)
-    run = {k: data[k] for k in RUN_KEYS if k in data}
+    run = {k: data[k] for k in (*RUN_KEYS, *SCHEDULE_KEYS) if k in data}
     for key, value in run.items():
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        if key == "curriculum":
+            if value not in TRAIN_CURRICULA:
+                raise ValueError(f"--config {file}: curriculum must be one of {', '.join(TRAIN_CURRICULA)}, got {value!r}")
+        elif isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"--config {file}: {key} must be a positive integer, got {value!r}")
-    hyper = {k: _check_value(k, v, parameters[k].default) for k, v in data.items() if k not in RUN_KEYS}
+    hyper = {
+        k: _check_value(k, v, parameters[k].default) for k, v in data.items() if k not in (*RUN_KEYS, *SCHEDULE_KEYS)
+    }
     for key, low in POSITIVE_KEYS.items():
         value = hyper.get(key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
@@ -385,7 +395,9 @@ def _resolve(settings: TrainSettings) -> dict[str, Any]:
     if not 0.0 < settings.percentile < 100.0:
         raise ValueError(f"--percentile must be in (0, 100), got {settings.percentile}")
     guidance = _guidance(settings)
+    schedule = {k: run[k] for k in SCHEDULE_KEYS if k in run and run[k] != "paper"}
     return {
+        **schedule,
         "algo": settings.algo,
         "env": settings.env,
         "seed": settings.seed,
@@ -413,13 +425,43 @@ def _check_run_file(out: Path, config: dict[str, Any]) -> None:
     path.write_text(json.dumps(config, indent=2))
 
 
-def curriculum_vec_env(env: str, n_slots: int, stage_steps: int, seed: int) -> Any:
-    """A :class:`~sb3_guider.MultiRobotVecEnv` on the paper's curriculum (Table 1) with ``stage_steps`` per stage."""
-    from guider_envs import paper_curriculum
+def curriculum_vec_env(env: str, n_slots: int, stage_steps: int, seed: int, curriculum: str = "paper") -> Any:
+    """
+    A :class:`~sb3_guider.MultiRobotVecEnv` on a curriculum with ``stage_steps`` per stage: the paper's (Table 1)
+    or ``"dense"`` (:func:`~guider_envs.dense_curriculum`, a fourth stage at the test's densest conditions).
+    """
+    from guider_envs import named_curriculum
     from sb3_guider import MultiRobotVecEnv
 
-    curriculum = paper_curriculum(currents=env == "maritime", stage_steps=stage_steps)
-    return MultiRobotVecEnv(env, curriculum=curriculum, n_slots=n_slots, seed=seed)
+    stages = named_curriculum(curriculum, currents=env == "maritime", stage_steps=stage_steps)
+    return MultiRobotVecEnv(env, curriculum=stages, n_slots=n_slots, seed=seed)
+
+
+class JointStepTargetUpdate(BaseCallback):
+    """
+    Copy the target network every ``joint_steps`` joint world steps, the reference code's unit, instead of every
+    ``target_update_interval`` transitions: IQN copies every ``target_update_interval // n_envs`` VecEnv steps and a
+    VecEnv step advances one joint step per world, so the interval is set to ``joint_steps * n_envs // n_worlds``
+    whenever the curriculum repacks the worlds (7 / 4 / 3 worlds of 3 / 5 / 7 robots on 21 slots: every
+    1,429 / 2,500 / 3,333 updates at one update per VecEnv step, against 476 for 10,000 transitions).
+
+    :param venv: The training :class:`~sb3_guider.MultiRobotVecEnv`.
+    :param joint_steps: Joint world steps between copies (the reference: 10,000).
+    """
+
+    def __init__(self, venv: Any, joint_steps: int) -> None:
+        super().__init__()
+        self.venv, self.joint_steps = venv, joint_steps
+
+    def _set_interval(self) -> None:
+        self.model.target_update_interval = max(self.joint_steps * self.venv.num_envs // self.venv.n_worlds, 1)
+
+    def _on_training_start(self) -> None:
+        self._set_interval()
+
+    def _on_step(self) -> bool:
+        self._set_interval()  # before IQN._on_step reads it; the worlds are repacked at a stage change
+        return True
 
 
 def build_model(
@@ -492,7 +534,9 @@ def _run_resolved(settings: TrainSettings, config: dict[str, Any]) -> dict[str, 
             "resumed_from": None,
             "finished_before": True,
         }
-    venv = curriculum_vec_env(settings.env, n_slots, config["stage_steps"], settings.seed)
+    venv = curriculum_vec_env(
+        settings.env, n_slots, config["stage_steps"], settings.seed, config.get("curriculum", "paper")
+    )
     curriculum = venv.curriculum
     checkpoints = out / "checkpoints"
 
@@ -576,6 +620,8 @@ def _callbacks(
         # last: the bar, and the final log dump (TensorBoard scalars even for a run shorter than --log-interval)
         TrainingProgressCallback(bar=not not settings.progress, desc=f"train {Path(settings.out).name}"),
     ]
+    if "target_update_joint_steps" in config:
+        callbacks.insert(0, JointStepTargetUpdate(venv, config["target_update_joint_steps"]))
     if config["guidance"] is not None:
         from sb3_guider.guidance import PGMGuidance
 

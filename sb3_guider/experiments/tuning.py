@@ -55,6 +55,7 @@ from sb3_guider.experiments.training import (
     RESERVED_KEYS,
     RUN_DEFAULTS,
     RUN_KEYS,
+    SCHEDULE_KEYS,
     algorithm_class,
     build_model,
     curriculum_vec_env,
@@ -354,6 +355,9 @@ def _run_settings(where: str, file: Path, data: dict[str, Any]) -> tuple[dict[st
         if not train_path.is_file():
             raise _fail(where, f"train_config: no file {str(train_path)!r} (paths are relative to the tune preset)")
         run, hyper = load_preset(train_path, "iqn")
+        schedule = sorted(set(run) & set(SCHEDULE_KEYS))
+        if schedule:
+            raise _fail(where, f"train_config {train_path.name}: {', '.join(schedule)} is not supported by tune (the paper curriculum only)")
     settings = {**RUN_DEFAULTS, **run}
     for key in RUN_KEYS:
         if key in data:

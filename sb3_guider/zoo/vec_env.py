@@ -13,9 +13,10 @@ every ``// n_envs`` of the zoo (eval, checkpoint and Optuna frequencies) stays r
 and keeps for the VecEnv:
 
 - ``curriculum``: ``"paper"`` (GUIDER Table 1, :func:`~guider_envs.paper_curriculum`; currents follow the world),
+  ``"dense"`` (those three and a fourth at the test's densest conditions, :func:`~guider_envs.dense_curriculum`),
   ``"reference"`` (Lin et al.'s six stages, Maritime only), a :class:`~guider_envs.Curriculum` (python configs) or
   ``None``; with a curriculum the training env ignores the scenario keys;
-- ``stage_steps``: joint world steps per stage of the paper curriculum (default 500,000).
+- ``stage_steps``: joint world steps per stage of the paper or dense curriculum (default 500,000 / 375,000).
 
 What each VecEnv gets depends on its *role*, which :class:`~sb3_guider.zoo.exp_manager.GuiderExperimentManager`
 sets around each ``create_envs`` call (:func:`env_role`):
@@ -43,7 +44,7 @@ import numpy as np
 from gymnasium.wrappers import HumanRendering, OrderEnforcing, PassiveEnvChecker
 from stable_baselines3.common.monitor import Monitor
 
-from guider_envs import Curriculum, paper_curriculum, reference_curriculum
+from guider_envs import CURRICULA, Curriculum, named_curriculum
 from guider_envs.navigation_env import NavigationEnv
 from sb3_guider.common.vec_env import MultiRobotVecEnv
 
@@ -52,7 +53,6 @@ LAST_TEST_ENV: ZooMultiRobotVecEnv | None = None
 #: The entry point of the guider ids inside the zoo process (see :func:`sb3_guider.zoo.cli.use_multi_robot_vec_env`).
 ZOO_ENTRY_POINT = "sb3_guider.zoo.vec_env:ZooNavigationEnv"
 #: Named curricula accepted by ``env_kwargs["curriculum"]``.
-CURRICULA = ("paper", "reference")
 #: Roles of a VecEnv (see the module docstring); ``probe`` is the zoo's one-env build for the spaces under --optimize.
 ROLES = ("train", "probe", "eval", "test")
 # Wrappers that gym.make / make_vec_env put around the configuration env; they hold no state the VecEnv needs.
@@ -91,24 +91,23 @@ def make_curriculum(curriculum: Any, stage_steps: int | None, currents: bool) ->
     """
     The curriculum an ``env_kwargs`` entry asks for.
 
-    :param curriculum: ``None``, ``"paper"``, ``"reference"`` or a :class:`~guider_envs.Curriculum`.
-    :param stage_steps: Joint world steps per stage (paper curriculum only; default 500,000).
-    :param currents: Whether the world has currents (the paper curriculum then has vortices).
+    :param curriculum: ``None``, a name of :data:`~guider_envs.CURRICULA` or a :class:`~guider_envs.Curriculum`.
+    :param stage_steps: Joint world steps per stage (paper and dense curricula only).
+    :param currents: Whether the world has currents (the paper and dense curricula then have vortices).
     :return: The curriculum, or ``None``.
     """
     if stage_steps is not None and (isinstance(stage_steps, bool) or not isinstance(stage_steps, int) or stage_steps < 1):
         raise ZooConfigError(f"env_kwargs stage_steps must be a positive integer, got {stage_steps!r}")
-    if curriculum != "paper" and stage_steps is not None:
-        raise ZooConfigError(f"env_kwargs stage_steps only applies to curriculum: paper, got curriculum={curriculum!r}")
     if curriculum is None or isinstance(curriculum, Curriculum):
+        if stage_steps is not None:
+            raise ZooConfigError(f"env_kwargs stage_steps only applies to a named curriculum, got curriculum={curriculum!r}")
         return curriculum
-    if curriculum == "paper":
-        return paper_curriculum(currents=currents, stage_steps=500_000 if stage_steps is None else stage_steps)
-    if curriculum == "reference":
-        if not currents:
-            raise ZooConfigError("env_kwargs curriculum: reference has vortices, so it needs a world with currents (Maritime)")
-        return reference_curriculum()
-    raise ZooConfigError(f"env_kwargs curriculum must be one of {CURRICULA}, a Curriculum or None, got {curriculum!r}")
+    if curriculum not in CURRICULA:
+        raise ZooConfigError(f"env_kwargs curriculum must be one of {CURRICULA}, a Curriculum or None, got {curriculum!r}")
+    try:
+        return named_curriculum(curriculum, currents, stage_steps)
+    except ValueError as error:
+        raise ZooConfigError(f"env_kwargs curriculum: {curriculum}: {error}") from None
 
 
 _NAVIGATION_KEYS = tuple(name for name in inspect.signature(NavigationEnv.__init__).parameters if name != "self")

@@ -97,8 +97,9 @@ def test_refuses_gym_wrappers_and_other_envs():
     ("kwargs", "message"),
     [
         ({"n_robot": 3}, r"unknown env_kwargs \['n_robot'\].*'n_robots'"),
-        ({"curriculum": "papr"}, "curriculum must be one of \\('paper', 'reference'\\)"),
-        ({"stage_steps": 100}, "stage_steps only applies to curriculum: paper"),
+        ({"curriculum": "papr"}, "curriculum must be one of \\('paper', 'dense', 'reference'\\)"),
+        ({"stage_steps": 100}, "stage_steps only applies to a named curriculum"),
+        ({"curriculum": "reference", "stage_steps": 100}, "stage_steps does not apply to it"),
         ({"curriculum": "paper", "stage_steps": 0}, "stage_steps must be a positive integer, got 0"),
         ({"world": "terrestrial", "curriculum": "reference"}, "needs a world with currents"),
     ],
@@ -112,6 +113,9 @@ def test_paper_curriculum_follows_the_world():
     assert ZooNavigationEnv(world="terrestrial", curriculum="paper").curriculum.stages[2].scenario.n_vortices == 0
     stages = ZooNavigationEnv(curriculum="paper").curriculum.stages
     assert [s.start_step for s in stages] == [0, 500_000, 1_000_000] and stages[2].scenario.n_vortices == 6
+    dense = ZooNavigationEnv(world="terrestrial", curriculum="dense").curriculum.stages
+    assert [s.start_step for s in dense] == [0, 375_000, 750_000, 1_125_000]
+    assert (dense[3].scenario.n_robots, dense[3].scenario.n_obstacles, dense[3].scenario.n_vortices) == (10, 6, 0)
 
 
 def test_a_test_env_keeps_enjoys_episode_statistics():
