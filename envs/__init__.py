@@ -35,13 +35,13 @@ from guider_envs.world import N_ACTIONS, BatchedWorld, StepResult
 __version__ = "0.1.0"
 
 __all__ = [
+    "CURRICULA",
     "DEFAULT_LAYOUT",
     "MARITIME_PHYSICS",
     "N_ACTIONS",
     "REWARD_PRESETS",
     "TERRESTRIAL_PHYSICS",
     "WORLD_PHYSICS",
-    "CURRICULA",
     "BatchedWorld",
     "Curriculum",
     "CurriculumStage",

@@ -149,9 +149,7 @@ def load_preset(path: str | os.PathLike[str] | None, algo: str) -> tuple[dict[st
                 raise ValueError(f"--config {file}: curriculum must be one of {', '.join(TRAIN_CURRICULA)}, got {value!r}")
         elif isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"--config {file}: {key} must be a positive integer, got {value!r}")
-    hyper = {
-        k: _check_value(k, v, parameters[k].default) for k, v in data.items() if k not in (*RUN_KEYS, *SCHEDULE_KEYS)
-    }
+    hyper = {k: _check_value(k, v, parameters[k].default) for k, v in data.items() if k not in (*RUN_KEYS, *SCHEDULE_KEYS)}
     for key, low in POSITIVE_KEYS.items():
         value = hyper.get(key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
@@ -454,7 +452,8 @@ class JointStepTargetUpdate(BaseCallback):
         self.venv, self.joint_steps = venv, joint_steps
 
     def _set_interval(self) -> None:
-        self.model.target_update_interval = max(self.joint_steps * self.venv.num_envs // self.venv.n_worlds, 1)
+        model: Any = self.model  # an IQN or IEQN
+        model.target_update_interval = max(self.joint_steps * self.venv.num_envs // self.venv.n_worlds, 1)
 
     def _on_training_start(self) -> None:
         self._set_interval()
@@ -534,9 +533,7 @@ def _run_resolved(settings: TrainSettings, config: dict[str, Any]) -> dict[str, 
             "resumed_from": None,
             "finished_before": True,
         }
-    venv = curriculum_vec_env(
-        settings.env, n_slots, config["stage_steps"], settings.seed, config.get("curriculum", "paper")
-    )
+    venv = curriculum_vec_env(settings.env, n_slots, config["stage_steps"], settings.seed, config.get("curriculum", "paper"))
     curriculum = venv.curriculum
     checkpoints = out / "checkpoints"
 

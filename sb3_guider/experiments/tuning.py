@@ -357,7 +357,8 @@ def _run_settings(where: str, file: Path, data: dict[str, Any]) -> tuple[dict[st
         run, hyper = load_preset(train_path, "iqn")
         schedule = sorted(set(run) & set(SCHEDULE_KEYS))
         if schedule:
-            raise _fail(where, f"train_config {train_path.name}: {', '.join(schedule)} is not supported by tune (the paper curriculum only)")
+            keys = ", ".join(schedule)
+            raise _fail(where, f"train_config {train_path.name}: {keys} is not supported by tune (the paper curriculum only)")
     settings = {**RUN_DEFAULTS, **run}
     for key in RUN_KEYS:
         if key in data:

@@ -44,6 +44,7 @@ def test_train_writes_checkpoints_and_resumes_from_the_newest(tmp_path, preset, 
     code, first = _train(out, preset, capsys, "--timesteps", "420")
     assert code == 0 and first["num_timesteps"] == 420 and first["resumed_from"] is None
     assert (out / "final_model.zip").is_file() and (out / "run.json").is_file()
+    assert not {"curriculum", "target_update_joint_steps"} & set(json.loads((out / "run.json").read_text()))
     model, buffer, clock = newest_checkpoint(out / "checkpoints")
     assert model.name == "rl_model_420_steps.zip" and buffer.is_file()
     assert {k: clock[k] for k in ("num_timesteps", "joint_steps")} == {
@@ -138,6 +139,8 @@ def test_train_with_a_learner_process_keeps_every_update_and_resumes(tmp_path, p
         (TINY, ["--guidance", "missing.pt"], "--guidance: no PGM file"),
         (TINY, ["--percentile", "100"], "--percentile"),
         (TINY, ["--threads", "0"], "--threads must be >= 1"),
+        ("curriculum: reference\n", [], "curriculum must be one of paper, dense, got 'reference'"),
+        ("target_update_joint_steps: 0\n", [], "target_update_joint_steps must be a positive integer, got 0"),
     ],
 )
 def test_bad_presets_and_paths_exit_2_before_training(tmp_path, capsys, text, extra, message):
@@ -184,6 +187,29 @@ def test_step_conversion_matches_the_paper_curriculum():
     assert abs(timesteps_for(1_500_000, 21, curriculum) - 7_625_000) <= 21
     assert abs(joint_steps_after(7_625_000, 21, curriculum) - 1_500_000) <= 7
     assert joint_steps_after(21 * 10, 21, curriculum) == 70
+
+
+def test_the_dense_curriculum_and_a_target_copy_in_joint_steps_follow_the_worlds(tmp_path, preset, capsys, monkeypatch):
+    """The target is copied every 28 joint world steps: every 28 / worlds VecEnv steps as the curriculum repacks the
+    21 slots into 7 / 4 / 3 / 2 worlds of 3 / 5 / 7 / 10 robots (the dense fourth stage)"""
+    from sb3_guider import IQN
+
+    copies = []
+    real = IQN._update_target_network
+    monkeypatch.setattr(
+        IQN, "_update_target_network", lambda self: copies.append((self._n_calls, self.env.n_worlds)) or real(self)
+    )
+    preset.write_text(TINY + "curriculum: dense\ntarget_update_joint_steps: 28\n")
+    out = tmp_path / "run"
+    code, summary = _train(out, preset, capsys, "--timesteps", "1600")
+    assert code == 0 and summary["stage"] == 3 and summary["joint_steps"] >= 180
+    gaps: dict[int, set[int]] = {}
+    for (before, worlds), (after, worlds_after) in itertools.pairwise(copies):
+        if worlds == worlds_after:
+            gaps.setdefault(worlds, set()).add(after - before)
+    assert gaps == {7: {4}, 4: {7}, 3: {9}, 2: {14}}  # 28 * 21 // worlds transitions, // 21 slots
+    run = json.loads((out / "run.json").read_text())
+    assert run["curriculum"] == "dense" and run["target_update_joint_steps"] == 28
 
 
 @pytest.mark.parametrize(

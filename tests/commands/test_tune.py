@@ -354,6 +354,13 @@ def test_bad_presets_and_storages_exit_2_before_training(tmp_path, capsys, pgm, 
     assert not (tmp_path / "study" / "trials").exists()
 
 
+def test_a_train_config_with_a_schedule_key_is_refused(tmp_path, capsys, pgm):
+    preset = write_preset(tmp_path)
+    (tmp_path / "train.yml").write_text(yaml.safe_dump({**TRAIN, "curriculum": "dense"}))
+    code, err = tune(capsys, preset, pgm, tmp_path / "study")
+    assert code == 2 and "train_config train.yml: curriculum is not supported by tune" in err
+
+
 def test_missing_pgm_exits_2(tmp_path, capsys):
     code, err = tune(capsys, write_preset(tmp_path), tmp_path / "none.pt", tmp_path / "study")
     assert code == 2 and "--pgm: no PGM file" in err

@@ -14,7 +14,9 @@ from guider_envs import (
     ScenarioConfig,
     ScenarioError,
     SpawnRules,
+    dense_curriculum,
     generate_scenario,
+    named_curriculum,
     paper_curriculum,
 )
 
@@ -155,6 +157,20 @@ def test_paper_curriculum_follows_table_1():
     assert curriculum.scenario_at(500_000).n_robots == 5
     assert curriculum.scenario_at(10**9).n_robots == 7
     assert all(s.scenario.n_vortices == 0 for s in paper_curriculum(currents=False).stages)
+
+
+def test_the_dense_curriculum_adds_the_tests_densest_conditions_within_the_paper_budget():
+    curriculum = dense_curriculum()
+    assert [s.start_step for s in curriculum.stages] == [0, 375_000, 750_000, 1_125_000]
+    last = curriculum.stages[3].scenario
+    assert (last.n_robots, last.n_obstacles, last.n_vortices, last.min_start_goal) == (10, 6, 6, 40.0)
+    assert [s.scenario for s in curriculum.stages[:3]] == [s.scenario for s in paper_curriculum(stage_steps=375_000).stages]
+    assert named_curriculum("dense", currents=False).stages[3].scenario.n_vortices == 0
+    assert named_curriculum("paper", currents=True, stage_steps=100).stages[2].start_step == 200
+    with pytest.raises(ValueError, match="unknown curriculum 'dens'; choose one of paper, dense, reference"):
+        named_curriculum("dens", currents=True)
+    with pytest.raises(ValueError, match="needs a world with currents"):
+        named_curriculum("reference", currents=False)
 
 
 def test_curriculum_validation():
