@@ -8,7 +8,10 @@ one world, deterministic, one torch thread), on real Maritime observations: a wo
 - ``ada``: IQN + AdaRisk (Lin et al.'s distance rule);
 - ``ada_veto_<size>``: IQN + AdaRisk + ``SafetyVeto(PGMSafetyRisk(pgm))`` as the policy's ``q_value_hook`` (what
   ``make_ada_iqn(..., veto=pgm.pt)`` builds), for an untrained PGM with a safety head of the default size
-  (``d_model=32, n_layers=1``) and of ``d_model=64, n_layers=2``.
+  (``d_model=32, n_layers=1``) and of ``d_model=64, n_layers=2`` (the guider preset's safety PGM);
+- ``guider``: IQN + an evolved program through the deployment path (``load_validated``: the sandbox-checked
+  ``FunctionRisk``), the constant ``0.4`` (what the guider preset's Maritime search returned);
+- ``guider_veto_<size>``: the same + the veto: GUIDER as ``make_guider(..., veto=pgm.pt)`` deploys it.
 
 Every repeat times a block of calls of each variant in turn (the order rotates), so that machine noise hits all
 alike; the medians over repeats are reported, with the ratio of each variant to ``iqn`` timed in the same run, by the
@@ -41,10 +44,13 @@ import torch as th  # noqa: E402
 from guider_envs import BatchedWorld, ScenarioConfig, resolve_world  # noqa: E402
 from sb3_guider import IQN, AdaRisk, IAPFController, MultiRobotVecEnv  # noqa: E402
 from sb3_guider.evaluation.methods import RiskAdaptedModel  # noqa: E402
+from sb3_guider.evolution import load_validated  # noqa: E402
 from sb3_guider.guidance.pgm import PGMConfig, PolicyGuidanceModel  # noqa: E402
 from sb3_guider.guidance.veto import PGMSafetyRisk, SafetyVeto  # noqa: E402
 
 TARGET_MS_PER_ROBOT = 0.2
+#: The evolved program of the guider variants (a constant, as the guider preset's search returned).
+EVOLVED_CONSTANT = "def risk_alpha(s):\n    return 0.4\n"
 PGM_SIZES = {"default": {}, "d64_l2": {"d_model": 64, "n_layers": 2}}
 
 
@@ -77,10 +83,14 @@ def make_variants(seed: int = 0) -> dict[str, RiskAdaptedModel]:
         return IQN("MultiRobotPolicy", venv, buffer_size=1000, device="cpu", seed=seed)
 
     variants = {"iqn": RiskAdaptedModel(iqn()), "ada": RiskAdaptedModel(iqn(), AdaRisk())}
+    variants["guider"] = RiskAdaptedModel(iqn(), load_validated(EVOLVED_CONSTANT))
     for name, size in PGM_SIZES.items():
         th.manual_seed(seed)
         pgm = PolicyGuidanceModel(PGMConfig(safety_head=True, **size)).eval()
         variants[f"ada_veto_{name}"] = RiskAdaptedModel(iqn(), AdaRisk(), SafetyVeto(PGMSafetyRisk(pgm)))
+        variants[f"guider_veto_{name}"] = RiskAdaptedModel(
+            iqn(), load_validated(EVOLVED_CONSTANT), SafetyVeto(PGMSafetyRisk(pgm))
+        )
     return variants
 
 
@@ -166,7 +176,7 @@ def main() -> None:
     largest = str(max(args.robots))
     result["target"] = {"ms_per_robot_at": int(largest), "target_ms": TARGET_MS_PER_ROBOT, "met_wall": {}, "met_cpu": {}}
     for name in variants:
-        if name.startswith("ada_veto"):
+        if "_veto_" in name:
             result["target"]["met_wall"][name] = result["ms_per_robot_decision"][largest][name] <= TARGET_MS_PER_ROBOT
             result["target"]["met_cpu"][name] = result["cpu_ms_per_robot_decision"][largest][name] <= TARGET_MS_PER_ROBOT
     result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]

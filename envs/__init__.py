@@ -28,7 +28,14 @@ from guider_envs.curriculum import (
     paper_curriculum,
     reference_curriculum,
 )
-from guider_envs.observation import DEFAULT_LAYOUT, ObservationLayout, Situation, decode_situation, min_clearance
+from guider_envs.observation import (
+    DEFAULT_LAYOUT,
+    ObservationLayout,
+    Situation,
+    decode_situation,
+    decode_situations,
+    min_clearance,
+)
 from guider_envs.scenario import Scenario, ScenarioError, generate_scenario
 from guider_envs.world import N_ACTIONS, BatchedWorld, StepResult
 
@@ -57,6 +64,7 @@ __all__ = [
     "SpawnRules",
     "StepResult",
     "decode_situation",
+    "decode_situations",
     "dense_curriculum",
     "generate_scenario",
     "min_clearance",

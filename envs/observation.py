@@ -135,31 +135,56 @@ def decode_situation(obs: np.ndarray, physics: PhysicsConfig = MARITIME_PHYSICS)
     obs = np.asarray(obs, dtype=float)
     if obs.ndim != 1:
         raise ValueError(f"decode_situation takes one observation (1-D), got shape {obs.shape}")
+    return decode_situations(obs[None], physics)[0]
+
+
+def decode_situations(obs: np.ndarray, physics: PhysicsConfig = MARITIME_PHYSICS) -> list[Situation]:
+    """
+    Decode a batch of observations ``(n, obs_size)`` into one :class:`Situation` each: the same views as
+    :func:`decode_situation` row by row, with the distances computed for the whole batch at once (a risk function is
+    called for every robot at every decision).
+    """
+    obs = np.asarray(obs, dtype=float)
+    if obs.ndim != 2:
+        raise ValueError(f"decode_situations takes a batch of observations (2-D), got shape {obs.shape}")
     parts = ObservationLayout.from_physics(physics).split(obs)
     r = physics.robot_radius
-    gx, gy = (float(v) for v in parts["goal"])
-    vx, vy = (float(v) for v in parts["velocity"])
-    obstacles = []
-    for (x, y, radius), real in zip(parts["obstacles"], parts["obstacle_mask"], strict=False):
-        if real:
-            d = float(np.hypot(x, y))
-            obstacles.append(ObstacleView(float(x), float(y), float(radius), d, d - float(radius) - r))
-    robots = []
-    for (x, y, ovx, ovy), real in zip(parts["robots"], parts["robot_mask"], strict=False):
-        if real:
-            d = float(np.hypot(x, y))
-            robots.append(RobotView(float(x), float(y), float(ovx), float(ovy), d, d - 2 * r))
-    return Situation(
-        goal_x=gx,
-        goal_y=gy,
-        goal_distance=float(np.hypot(gx, gy)),
-        vx=vx,
-        vy=vy,
-        speed=float(np.hypot(vx, vy)),
-        obstacles=tuple(obstacles),
-        robots=tuple(robots),
-        robot_radius=r,
-    )
+    obstacles, robots = parts["obstacles"], parts["robots"]  # (n, O, 3), (n, R, 4)
+    obstacle_distance = np.hypot(obstacles[..., 0], obstacles[..., 1])  # (n, O)
+    robot_distance = np.hypot(robots[..., 0], robots[..., 1])  # (n, R)
+    goal, velocity = parts["goal"], parts["velocity"]  # (n, 2) each
+    goal_distance, speed = np.hypot(goal[:, 0], goal[:, 1]), np.hypot(velocity[:, 0], velocity[:, 1])  # (n,) each
+    situations = []
+    for i in range(len(obs)):
+        obstacle_views = tuple(
+            ObstacleView(x, y, radius, d, d - radius - r)
+            for (x, y, radius), d, real in zip(
+                obstacles[i].tolist(), obstacle_distance[i].tolist(), parts["obstacle_mask"][i].tolist(), strict=True
+            )
+            if real
+        )
+        robot_views = tuple(
+            RobotView(x, y, ovx, ovy, d, d - 2 * r)
+            for (x, y, ovx, ovy), d, real in zip(
+                robots[i].tolist(), robot_distance[i].tolist(), parts["robot_mask"][i].tolist(), strict=True
+            )
+            if real
+        )
+        (gx, gy), (vx, vy) = goal[i].tolist(), velocity[i].tolist()
+        situations.append(
+            Situation(
+                goal_x=gx,
+                goal_y=gy,
+                goal_distance=float(goal_distance[i]),
+                vx=vx,
+                vy=vy,
+                speed=float(speed[i]),
+                obstacles=obstacle_views,
+                robots=robot_views,
+                robot_radius=r,
+            )
+        )
+    return situations
 
 
 def min_clearance(obs: np.ndarray, physics: PhysicsConfig = MARITIME_PHYSICS) -> np.ndarray:

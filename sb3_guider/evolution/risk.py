@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from guider_envs import MARITIME_PHYSICS, PhysicsConfig, Situation, decode_situation
+from guider_envs import MARITIME_PHYSICS, PhysicsConfig, Situation, decode_situation, decode_situations
 from guider_envs.observation import ObservationLayout
 from sb3_guider.common.risk_adapters import MIN_ALPHA, AdaRisk
 from sb3_guider.evolution.restricted import QUANTILE_FIELDS, RICH_FIELDS, compile_program, enrich_situation, program_fields
@@ -187,20 +187,27 @@ class FunctionRisk:
                 stacklevel=3,
             )
 
-    def safe_call(self, situation: Situation) -> float | None:
+    def safe_call(self, situation: Situation, timer: bool | None = None) -> float | None:
         """
         One call of the function: its level in ``[0, 1]``, or ``None`` (recorded in :attr:`failures`) when it
         raised, returned garbage or overran its budget.
 
+        With the deployment timer, the call's CPU time is the timer's: an overrun is a call it interrupted, or one
+        that outlasted it inside a single C-level operation (the timer then reads 0 when it is disarmed). Without the
+        timer (another thread), the thread's CPU clock is read before and after the call. The timer costs two
+        ``setitimer`` calls (~4 us), the clock two reads that cost 35-550 us each in this project's virtual machines.
+
         :param situation: The slot's situation.
+        :param timer: Whether the deployment timer is available (the batch asks once); default: ask.
         """
         if self.disabled:
             return None
         import signal
         import time
 
-        timer = _DeploymentTimer.available()
-        start = time.thread_time()
+        timer = _DeploymentTimer.available() if timer is None else timer
+        start = None if timer else time.thread_time()
+        remaining = self.max_call_seconds
         try:
             if timer:
                 _DeploymentTimer.armed = True
@@ -210,7 +217,7 @@ class FunctionRisk:
             finally:
                 if timer:
                     _DeploymentTimer.armed = False
-                    signal.setitimer(signal.ITIMER_VIRTUAL, 0.0)
+                    remaining = signal.setitimer(signal.ITIMER_VIRTUAL, 0.0)[0]  # 0.0: it expired
         except _CallOverrun:
             self.disabled = True
             self._fail("overrun", f"interrupted after {self.max_call_seconds * 1e3:.1f} ms")
@@ -218,10 +225,10 @@ class FunctionRisk:
         except Exception as error:
             self._fail("raised", f"{type(error).__name__}: {error}"[:200])
             return None
-        elapsed = time.thread_time() - start
-        if elapsed > self.max_call_seconds:
+        elapsed = self.max_call_seconds - remaining if start is None else time.thread_time() - start
+        if (timer and remaining <= 0.0) or elapsed > self.max_call_seconds:
             self.disabled = True
-            self._fail("overrun", f"{elapsed * 1e3:.1f} ms (budget {self.max_call_seconds * 1e3:.1f} ms)")
+            self._fail("overrun", f"over its budget of {self.max_call_seconds * 1e3:.1f} ms of CPU time")
             return None
         if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
             self._fail("output-type", f"returned {type(value).__name__}")
@@ -267,9 +274,11 @@ class FunctionRisk:
             forward = np.clip(obs[:, layout.velocity][:, 0], 0.0, self.physics.max_speed)
             self._water = np.where(self._fresh, forward, self._water)
             self._fresh[:] = False
-        for slot in np.flatnonzero(np.any(obs != 0, axis=1)):
-            water = float(self._water[slot]) if self.rich else None
-            value = self.safe_call(self.situation(obs[slot], None if q is None else q[slot], water))
+        active = np.flatnonzero(np.any(obs != 0, axis=1))
+        timer = _DeploymentTimer.available()  # one thread for the whole batch
+        for slot, base in zip(active, decode_situations(obs[active], self.physics), strict=True):
+            situation = enrich_situation(base, None if q is None else q[slot], float(self._water[slot])) if self.rich else base
+            value = self.safe_call(situation, timer)
             if value is None:
                 value = float(self._fallback.alpha(obs[slot : slot + 1])[0])
             alphas[slot] = min(max(value, self.min_alpha), 1.0)

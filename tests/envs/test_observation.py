@@ -3,7 +3,14 @@ import math
 import numpy as np
 import pytest
 
-from guider_envs import DEFAULT_LAYOUT, MARITIME_PHYSICS, TERRESTRIAL_PHYSICS, decode_situation, min_clearance
+from guider_envs import (
+    DEFAULT_LAYOUT,
+    MARITIME_PHYSICS,
+    TERRESTRIAL_PHYSICS,
+    decode_situation,
+    decode_situations,
+    min_clearance,
+)
 
 from .helpers import make_scenario, world_with
 
@@ -63,6 +70,12 @@ def test_situation_view_and_vectorised_clearance():
     assert s.min_clearance == pytest.approx(1.2, abs=1e-5)
     np.testing.assert_allclose(min_clearance(obs), [s.min_clearance, decode_situation(obs[1]).min_clearance], atol=1e-5)
     assert min_clearance(np.zeros(39)) == np.inf
+    batch = np.concatenate([obs, np.zeros((1, 39), dtype=np.float32)])  # and a finished robot's zero row
+    situations = decode_situations(batch)
+    assert situations == [decode_situation(row) for row in batch] and situations[0] == s
+    assert situations[2].obstacles == () and situations[2].min_clearance == np.inf
+    with pytest.raises(ValueError, match=r"a batch of observations \(2-D\), got shape \(39,\)"):
+        decode_situations(obs[0])
 
 
 def test_observation_dtype_and_shape():

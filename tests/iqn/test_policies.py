@@ -215,8 +215,15 @@ def test_deterministic_acting_shares_one_fraction_row_and_matches_the_per_row_va
         shared = policy.q_values(obs, deterministic=True)
         per_row = policy.quantile_net(obs, taus.expand(5, -1)).mean(dim=1)
     th.testing.assert_close(shared, per_row)
-    # per-sample levels and random fractions keep one row per sample
-    assert policy.acting_taus(5, deterministic=True, alpha=np.full(5, 0.5, dtype=np.float32)).shape == (5, 32)
+    # one level given per sample, the same for all (a constant risk function): one row, the same values exactly
+    equal = np.full(5, 0.5, dtype=np.float32)
+    assert policy.acting_taus(5, deterministic=True, alpha=equal).shape == (1, 32)
+    with th.no_grad():
+        one_row = policy.q_values(obs, deterministic=True, alpha=equal)
+        taus = policy._alpha_tensor(5, equal) * midpoint_fractions(5, 32)
+        assert th.equal(one_row, policy._acting_values(obs, taus))  # the per-row pass
+    # different levels and random fractions keep one row per sample
+    assert policy.acting_taus(5, deterministic=True, alpha=np.array([0.5, 0.5, 0.4, 0.5, 0.5])).shape == (5, 32)
     assert policy.acting_taus(5, deterministic=False).shape == (5, 32)
 
 
