@@ -299,7 +299,7 @@ class IQNPolicy(BasePolicy):
         """
         if alpha is None:
             alpha = self.alpha
-        if deterministic and np.ndim(alpha) == 1 and len(alpha) and bool(np.all(alpha == alpha[0])):
+        if deterministic and isinstance(alpha, np.ndarray) and alpha.ndim == 1 and len(alpha) and (alpha == alpha[0]).all():
             alpha = float(alpha[0])  # one level for the whole batch (a constant risk function): the same fractions
         # One row for all samples when they share it: the fraction embedding is then computed K times, not B * K
         shared = deterministic and (self.risk_distortion is not None or np.ndim(alpha) == 0)
