@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from guider_envs import MARITIME_PHYSICS, PhysicsConfig, Situation, decode_situation, decode_situations
+from guider_envs import MARITIME_PHYSICS, PhysicsConfig, Situation, decode_situations
 from guider_envs.observation import ObservationLayout
 from sb3_guider.common.risk_adapters import MIN_ALPHA, AdaRisk
 from sb3_guider.evolution.restricted import QUANTILE_FIELDS, RICH_FIELDS, compile_program, enrich_situation, program_fields
@@ -194,8 +194,8 @@ class FunctionRisk:
 
         With the deployment timer, the call's CPU time is the timer's: an overrun is a call it interrupted, or one
         that outlasted it inside a single C-level operation (the timer then reads 0 when it is disarmed). Without the
-        timer (another thread), the thread's CPU clock is read before and after the call. The timer costs two
-        ``setitimer`` calls (~4 us), the clock two reads that cost 35-550 us each in this project's virtual machines.
+        timer (another thread), the thread's CPU clock is read before and after the call (two system calls, which the
+        timer spares the main thread at every robot decision).
 
         :param situation: The slot's situation.
         :param timer: Whether the deployment timer is available (the batch asks once); default: ask.
@@ -241,21 +241,6 @@ class FunctionRisk:
             self._fail("out-of-range", f"returned {value}")
             return None
         return value
-
-    def situation(
-        self, observation: np.ndarray, quantiles: np.ndarray | None = None, water_speed: float | None = None
-    ) -> Situation:
-        """
-        The view the function gets of one slot.
-
-        :param observation: The slot's observation.
-        :param quantiles: Its risk-neutral quantiles ``(n_tau, n_actions)`` when the adapter asked for them.
-        :param water_speed: The slot's speed through the water (rich views; default the forward ground speed).
-        """
-        base = decode_situation(observation, self.physics)
-        if not self.rich:
-            return base
-        return enrich_situation(base, quantiles, water_speed)
 
     def alpha(self, observations: np.ndarray | dict[str, np.ndarray], quantiles: th.Tensor | None = None) -> np.ndarray:
         """One CVaR level per slot; the function is called once per active slot."""
