@@ -267,7 +267,8 @@ def test_a_resumed_run_counts_the_episodes_of_an_uninterrupted_one(tmp_path, pre
 
     # Episodes of 2 steps (the cap; nobody arrives 30 m away in 2 steps): every world ends all its robots' episodes
     # every second VecEnv step whatever the actions, so the counts do not depend on what the policy does.
-    def two_step_worlds(env, n_slots, stage_steps, seed):
+    def two_step_worlds(env, n_slots, stage_steps, seed, curriculum="paper"):
+        assert curriculum == "paper"
         return MultiRobotVecEnv(
             env, curriculum=paper_curriculum(currents=False, stage_steps=stage_steps), n_slots=n_slots, seed=seed, max_steps=2
         )
