@@ -52,7 +52,6 @@ from sb3_guider.common.vec_env import MultiRobotVecEnv
 LAST_TEST_ENV: ZooMultiRobotVecEnv | None = None
 #: The entry point of the guider ids inside the zoo process (see :func:`sb3_guider.zoo.cli.use_multi_robot_vec_env`).
 ZOO_ENTRY_POINT = "sb3_guider.zoo.vec_env:ZooNavigationEnv"
-#: Named curricula accepted by ``env_kwargs["curriculum"]``.
 #: Roles of a VecEnv (see the module docstring); ``probe`` is the zoo's one-env build for the spaces under --optimize.
 ROLES = ("train", "probe", "eval", "test")
 # Wrappers that gym.make / make_vec_env put around the configuration env; they hold no state the VecEnv needs.
