@@ -206,7 +206,7 @@ class FunctionRisk:
         import time
 
         timer = _DeploymentTimer.available() if timer is None else timer
-        start = None if timer else time.thread_time()
+        start = 0.0 if timer else time.thread_time()  # the thread's CPU clock only where the timer does not run
         remaining = self.max_call_seconds
         try:
             if timer:
@@ -225,8 +225,8 @@ class FunctionRisk:
         except Exception as error:
             self._fail("raised", f"{type(error).__name__}: {error}"[:200])
             return None
-        elapsed = self.max_call_seconds - remaining if start is None else time.thread_time() - start
-        if (timer and remaining <= 0.0) or elapsed > self.max_call_seconds:
+        overrun = (remaining <= 0.0) if timer else (time.thread_time() - start > self.max_call_seconds)
+        if overrun:
             self.disabled = True
             self._fail("overrun", f"over its budget of {self.max_call_seconds * 1e3:.1f} ms of CPU time")
             return None
