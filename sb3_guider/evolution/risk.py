@@ -95,6 +95,9 @@ class FunctionRisk:
     :param needs_quantiles: Ask the policy for the quantiles (the situations then carry ``U(s)`` and the spread).
     :param rich: Give the function :class:`RichSituation` views (time to collision, current estimate); implied by
         ``needs_quantiles``.
+    :param reads_situation: ``False`` for a function that reads no field of its situation (a validated program
+        without view attributes, such as an evolved constant): its value cannot depend on the situation, so a
+        batch decodes one and passes it to every slot's call.
     """
 
     def __init__(
@@ -105,6 +108,7 @@ class FunctionRisk:
         max_call_seconds: float = 0.05,
         needs_quantiles: bool = False,
         rich: bool = False,
+        reads_situation: bool = True,
     ) -> None:
         if not callable(fn):
             raise TypeError(f"fn must be callable, got {type(fn).__name__}")
@@ -118,6 +122,7 @@ class FunctionRisk:
         self.max_call_seconds = float(max_call_seconds)
         self.needs_quantiles = bool(needs_quantiles)
         self.rich = bool(rich or needs_quantiles)
+        self.reads_situation = bool(reads_situation or self.rich)
         self.failures: dict[str, int] = {}
         self.disabled = False
         self._fallback = AdaRisk(min_alpha=self.min_alpha, physics=physics)
@@ -261,7 +266,10 @@ class FunctionRisk:
             self._fresh[:] = False
         active = np.flatnonzero(np.any(obs != 0, axis=1))
         timer = _DeploymentTimer.available()  # one thread for the whole batch
-        for slot, base in zip(active, decode_situations(obs[active], self.physics), strict=True):
+        situations = decode_situations(obs[active if self.reads_situation else active[:1]], self.physics)
+        if not self.reads_situation:
+            situations = situations * len(active)  # (decoding is most of a constant program's cost)
+        for slot, base in zip(active, situations, strict=True):
             situation = enrich_situation(base, None if q is None else q[slot], float(self._water[slot])) if self.rich else base
             value = self.safe_call(situation, timer)
             if value is None:
@@ -304,4 +312,5 @@ def deploy_unchecked(source: str, filename: str = "<risk_alpha>", **kwargs: Any)
     used = program_fields(source)
     kwargs.setdefault("rich", bool(used & RICH_FIELDS))
     kwargs.setdefault("needs_quantiles", bool(used & QUANTILE_FIELDS))
+    kwargs.setdefault("reads_situation", bool(used))
     return FunctionRisk(compile_program(source, filename=filename), **kwargs)

@@ -684,60 +684,71 @@ class NumpyPGM:
     thread: for 11 tokens and a batch of 12, torch's per-operator overhead dominates, numpy's is a few times lower.
     Built from a trained model; results match it to float32 rounding.
 
+    The constant factors are folded into the weights once (the layer norms' affine parts into the linear layer that
+    reads them, the attention scale into the queries, GELU's ``sqrt(2/pi)`` into ``fc1`` and its ``1/2`` into
+    ``fc2``), and the last block computes the query of the self token only: at a 12-robot batch the d64/2-layer
+    encoder's elementwise work, not its products, was most of its time.
+
     :param model: The trained PGM.
     """
 
     def __init__(self, model: PolicyGuidanceModel) -> None:
         self.config = model.config
-        sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.state_dict().items()}
+        sd = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in model.state_dict().items()}
         types = model.token_type.cpu().numpy()
         self.token_index = model.token_index.cpu().numpy()  # (T, F)
-        self.weight = sd["type_weight"][types]  # (T, F, d)
-        self.bias = sd["type_bias"][types]  # (T, d)
+        self.weight = _f32(sd["type_weight"][types])  # (T, F, d): one product per token, batched over the tokens
+        self.bias = _f32(sd["type_bias"][types])  # (T, d)
         self.scale = model.feature_scale.cpu().numpy()
         self.slot_x = model.slot_x.cpu().numpy()
-        self.blocks = [
-            {name: sd[f"blocks.{i}.{name}"] for name in _BLOCK_PARAMS} | {"heads": model.config.n_heads}
-            for i in range(model.config.n_layers)
-        ]
-        self.norm_w, self.norm_b = sd["norm.weight"], sd["norm.bias"]
-        self.fine_w, self.fine_b = sd["fine_head.weight"].T.copy(), sd["fine_head.bias"]
-        self.coarse_w, self.coarse_b = sd["coarse_head.weight"].T.copy(), sd["coarse_head.bias"]
+        self.blocks = [_fold_block(sd, f"blocks.{i}.", model.config.n_heads) for i in range(model.config.n_layers)]
+        self.norm_w, self.norm_b = _f32(sd["norm.weight"]), _f32(sd["norm.bias"])
+        self.fine_w, self.fine_b = _f32(sd["fine_head.weight"].T), _f32(sd["fine_head.bias"])
+        self.coarse_w, self.coarse_b = _f32(sd["coarse_head.weight"].T), _f32(sd["coarse_head.bias"])
         self.safety = (
             (
-                sd["safety_head.0.weight"].T.copy(),
-                sd["safety_head.0.bias"],
-                sd["safety_head.2.weight"].T.copy(),
-                sd["safety_head.2.bias"],
+                _f32(sd["safety_head.0.weight"].T * _GELU_C),
+                _f32(sd["safety_head.0.bias"] * _GELU_C),
+                _f32(sd["safety_head.2.weight"].T * (0.5 / _GELU_C)),
+                _f32(sd["safety_head.2.bias"]),
             )
             if model.safety_head is not None
             else None
         )
-        for block in self.blocks:  # pre-transpose the linear layers: x @ W.T -> x @ Wt
-            for name in ("qkv", "proj", "fc1", "fc2"):
-                block[f"{name}.weight"] = block[f"{name}.weight"].T.copy()
 
     @staticmethod
     def _ln(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
-        mu = x.mean(-1, keepdims=True)
-        xc = x - mu
-        return xc / np.sqrt((xc * xc).mean(-1, keepdims=True) + 1e-5) * w + b
+        return _normalise(x) * w + b
 
-    def _block(self, x: np.ndarray, bias: np.ndarray, p: dict[str, Any], self_only: bool) -> np.ndarray:
+    @staticmethod
+    def _block(x: np.ndarray, bias: np.ndarray, p: dict[str, Any], self_only: bool) -> np.ndarray:
         b, t, d = x.shape
         h = p["heads"]
         hd = d // h
-        qkv = (self._ln(x, p["ln1.weight"], p["ln1.bias"]) @ p["qkv.weight"] + p["qkv.bias"]).reshape(b, t, 3, h, hd)
-        q = (qkv[:, :1, 0] if self_only else qkv[:, :, 0]).transpose(0, 2, 1, 3)  # (B, H, Tq, hd)
-        k, v = qkv[:, :, 1].transpose(0, 2, 3, 1), qkv[:, :, 2].transpose(0, 2, 1, 3)  # (B, H, hd, T), (B, H, T, hd)
-        att = q @ k * np.float32(hd**-0.5) + bias  # (B, H, Tq, T)
-        att = np.exp(att - att.max(-1, keepdims=True))
-        att /= att.sum(-1, keepdims=True)
-        y = (att @ v).transpose(0, 2, 1, 3).reshape(b, q.shape[2], d)
-        x = (x[:, :1] if self_only else x) + y @ p["proj.weight"] + p["proj.bias"]
-        f = self._ln(x, p["ln2.weight"], p["ln2.bias"]) @ p["fc1.weight"] + p["fc1.bias"]
-        f = 0.5 * f * (1.0 + np.tanh(np.float32(math.sqrt(2.0 / math.pi)) * (f + np.float32(0.044715) * f * f * f)))
-        return x + f @ p["fc2.weight"] + p["fc2.bias"]
+        flat = x.reshape(b * t, d)
+        z = _normalise(flat)  # ln1 without its affine part (folded into the products below)
+        if self_only:  # only the self token's output is read: its query alone, every token's key and value
+            kv = (z @ p["kv.weight"] + p["kv.bias"]).reshape(b, t, 2, h, hd)
+            q = (z.reshape(b, t, d)[:, 0] @ p["q.weight"] + p["q.bias"]).reshape(b, h, 1, hd)  # (B, H, 1, hd)
+            k, v = kv[:, :, 0].transpose(0, 2, 3, 1), kv[:, :, 1].transpose(0, 2, 1, 3)
+            residual = x[:, 0]  # (B, d)
+        else:
+            qkv = (z @ p["qkv.weight"] + p["qkv.bias"]).reshape(b, t, 3, h, hd)
+            q = qkv[:, :, 0].transpose(0, 2, 1, 3)  # (B, H, T, hd)
+            k, v = qkv[:, :, 1].transpose(0, 2, 3, 1), qkv[:, :, 2].transpose(0, 2, 1, 3)  # (B, H, hd, T), (B, H, T, hd)
+            residual = flat  # (B * T, d)
+        att = q @ k  # (B, H, Tq, T), already scaled
+        att += bias
+        att -= att.max(-1, keepdims=True)
+        np.exp(att, out=att)
+        att /= np.add.reduce(att, -1, keepdims=True)
+        tq = q.shape[2]
+        y = (att @ v).transpose(0, 2, 1, 3).reshape(b * tq, d)
+        x = residual + y @ p["proj.weight"]
+        x += p["proj.bias"]
+        x += _gelu_folded(_normalise(x) @ p["fc1.weight"] + p["fc1.bias"]) @ p["fc2.weight"]
+        x += p["fc2.bias"]
+        return x.reshape(b, tq, d)
 
     def probabilities(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``p_fine (B, 9)``, ``p_coarse (B, 3)`` for ``(B, obs_size)`` observations."""
@@ -751,10 +762,8 @@ class NumpyPGM:
         """``(B, 9)`` safety-head probabilities (the model must have a safety head)."""
         if self.safety is None:
             raise ValueError("this PGM has no safety head (PGMConfig(safety_head=True) adds one)")
-        w1, b1, w2, b2 = self.safety
-        f = self.encode(obs) @ w1 + b1
-        f = 0.5 * f * (1.0 + np.tanh(np.float32(math.sqrt(2.0 / math.pi)) * (f + np.float32(0.044715) * f * f * f)))
-        logits = f @ w2 + b2
+        w1, b1, w2, b2 = self.safety  # GELU's constants folded in, as in the blocks
+        logits = _gelu_folded(self.encode(obs) @ w1 + b1) @ w2 + b2
         return 1.0 / (1.0 + np.exp(-logits))
 
     def encode(self, obs: np.ndarray) -> np.ndarray:
@@ -767,7 +776,7 @@ class NumpyPGM:
         )
         aug = np.concatenate([obs * self.scale, extra], axis=1)  # (B, obs_size + 4)
         feats = aug[:, self.token_index]  # (B, T, F)
-        x = np.einsum("btf,tfd->btd", feats, self.weight) + self.bias  # (B, T, d)
+        x = (feats.transpose(1, 0, 2) @ self.weight).transpose(1, 0, 2) + self.bias  # (T, B, F) @ (T, F, d) -> (B, T, d)
         pad = (np.abs(obs[:, self.slot_x]) < 1e-3) & (np.abs(obs[:, self.slot_x + 1]) < 1e-3)  # (B, O + R)
         bias = np.zeros((b, 1, 1, x.shape[1]), dtype=np.float32)
         bias[:, 0, 0, 1:][pad] = -np.inf
@@ -789,6 +798,64 @@ class NumpyPGM:
         prior = np.where(fine_ok[:, None], pf, np.where(coarse_ok[:, None], broadcast, 0.0)).astype(np.float32)
         branch = np.where(fine_ok, BRANCH_FINE, np.where(coarse_ok, BRANCH_COARSE, BRANCH_NONE))
         return prior, branch
+
+
+_GELU_C = math.sqrt(2.0 / math.pi)  # GELU's tanh form: 0.5 f (1 + tanh(c (f + 0.044715 f^3)))
+
+
+def _f32(array: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(array, dtype=np.float32)
+
+
+def _normalise(x: np.ndarray) -> np.ndarray:
+    """Layer norm over the last axis without its affine part (eps 1e-5, as ``nn.LayerNorm``)."""
+    xc = x - np.add.reduce(x, -1, keepdims=True) * np.float32(1.0 / x.shape[-1])
+    scale = np.add.reduce(xc * xc, -1, keepdims=True)
+    scale *= np.float32(1.0 / x.shape[-1])
+    scale += np.float32(1e-5)
+    np.sqrt(scale, out=scale)
+    xc /= scale
+    return xc
+
+
+def _gelu_folded(g: np.ndarray) -> np.ndarray:
+    """``2 c gelu(f)`` from ``g = c f``: ``g (1 + tanh(g (1 + 0.044715 g^2 / c^2)))``. The layer that produces ``g``
+    carries the factor ``c`` and the layer that reads the result ``1 / (2 c)``."""
+    u = g * g
+    u *= np.float32(0.044715 / _GELU_C**2)
+    u += np.float32(1.0)
+    u *= g
+    np.tanh(u, out=u)
+    u += np.float32(1.0)
+    u *= g
+    return u
+
+
+def _fold_block(sd: dict[str, np.ndarray], prefix: str, n_heads: int) -> dict[str, Any]:
+    """One encoder block's float32 weights with its constants folded in (see :class:`NumpyPGM`); ``x @ W`` layout."""
+    w = {name: sd[prefix + name] for name in _BLOCK_PARAMS}
+    d = len(w["ln1.weight"])
+    qkv_w = w["ln1.weight"][:, None] * w["qkv.weight"].T  # (d, 3d): LN1's scale on the inputs
+    qkv_b = w["ln1.bias"] @ w["qkv.weight"].T + w["qkv.bias"]  # LN1's shift through the product
+    qkv_w[:, :d] *= (d // n_heads) ** -0.5  # the attention scale, in the queries
+    qkv_b[:d] *= (d // n_heads) ** -0.5
+    fc1_w = w["ln2.weight"][:, None] * w["fc1.weight"].T * _GELU_C
+    fc1_b = (w["ln2.bias"] @ w["fc1.weight"].T + w["fc1.bias"]) * _GELU_C
+    return {
+        "heads": n_heads,
+        "qkv.weight": _f32(qkv_w),
+        "qkv.bias": _f32(qkv_b),
+        "q.weight": _f32(qkv_w[:, :d]),
+        "q.bias": _f32(qkv_b[:d]),
+        "kv.weight": _f32(qkv_w[:, d:]),
+        "kv.bias": _f32(qkv_b[d:]),
+        "proj.weight": _f32(w["proj.weight"].T),
+        "proj.bias": _f32(w["proj.bias"]),
+        "fc1.weight": _f32(fc1_w),
+        "fc1.bias": _f32(fc1_b),
+        "fc2.weight": _f32(w["fc2.weight"].T * (0.5 / _GELU_C)),
+        "fc2.bias": _f32(w["fc2.bias"]),
+    }
 
 
 class PGMPolicy:

@@ -62,6 +62,22 @@ def test_function_risk_calls_the_function_on_active_slots_only():
     assert adapter.failures == {}
 
 
+def test_deployed_programs_decode_what_they_read():
+    from sb3_guider.evolution.risk import deploy_unchecked
+
+    batch = np.stack([obs_with(obstacles=[(5, 0, 1)]), obs_with(), obs_with(robots=[(0, 7, 0, 0)])])
+    batch[1] = 0.0  # an inactive slot
+    constant = deploy_unchecked("def risk_alpha(s):\n    return 0.4\n")
+    reader = deploy_unchecked("def risk_alpha(s):\n    return min(1.0, s.goal_distance / 100.0 + len(s.obstacles) / 10.0)\n")
+    assert not constant.reads_situation and reader.reads_situation
+    np.testing.assert_allclose(constant.alpha(batch), [0.4, 1.0, 0.4], atol=1e-6)
+    np.testing.assert_allclose(reader.alpha(batch), [0.3, 1.0, 0.2], atol=1e-6)  # each slot its own situation
+    seen = []
+    spy = FunctionRisk(lambda s: seen.append(s) or 0.5, reads_situation=False)
+    spy.alpha(batch)
+    assert len(seen) == 2 and seen[0] is seen[1]  # one decoded situation for the batch's active slots
+
+
 GARBAGE = {
     "raised": lambda s: math.log(-1.0),
     "non-finite": lambda s: float("nan"),
