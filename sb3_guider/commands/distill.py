@@ -13,7 +13,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-from sb3_guider.experiments.distillation import DistillSettings, format_summary, run_distill
+from sb3_guider.experiments.distillation import DistillSettings, check_pgm_size, format_summary, pgm_size, run_distill
 
 __all__ = ["add_distill_parser", "distill_main", "format_summary"]
 
@@ -61,6 +61,15 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of collection, split and training")
     parser.add_argument("--tau-fine", type=float, default=None, help="fine-head threshold (default: PGMConfig's)")
     parser.add_argument("--tau-coarse", type=float, default=None, help="coarse-head threshold (default: PGMConfig's)")
+    parser.add_argument(
+        "--d-model", type=int, default=None, help="PGM token width (default: PGMConfig's 32; the simulator teacher's 64)"
+    )
+    parser.add_argument(
+        "--n-layers", type=int, default=None, help="PGM encoder layers (default: PGMConfig's 1; the simulator teacher's 2)"
+    )
+    parser.add_argument(
+        "--d-ff", type=int, default=None, help="PGM feed-forward width (default: PGMConfig's 64; the simulator teacher's 128)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=distill_main)
     return parser
@@ -70,6 +79,8 @@ def run_privileged(args: argparse.Namespace) -> dict[str, Any]:
     """``guider distill --teacher simulator``: :func:`~sb3_guider.guidance.privileged.distill_privileged`."""
     from sb3_guider.guidance.privileged import PrivilegedDistillConfig, distill_privileged
 
+    size = pgm_size(args.d_model, args.n_layers, args.d_ff)
+    check_pgm_size(size)
     if not str(args.behaviour).endswith(".zip") or not Path(args.behaviour).is_file():
         raise ValueError(
             "--teacher simulator labels the states of an IQN policy: --behaviour must be an IQN checkpoint .zip, "
@@ -79,7 +90,7 @@ def run_privileged(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"--alpha must be in (0, 1], got {args.alpha}")
     if not args.safety_pos_weight > 0.0:
         raise ValueError(f"--safety-pos-weight must be > 0, got {args.safety_pos_weight}")
-    pgm = {**PrivilegedDistillConfig().pgm, "safety_pos_weight": args.safety_pos_weight}
+    pgm = {**PrivilegedDistillConfig().pgm, **size, "safety_pos_weight": args.safety_pos_weight}
     config = PrivilegedDistillConfig(
         world=args.env,
         rounds=args.rounds,

@@ -45,6 +45,26 @@ BEHAVIOURS = ("iapf", "random", "rvo", "planner")
 VALIDATION_SHARE = 0.2
 
 
+def pgm_size(d_model: int | None = None, n_layers: int | None = None, d_ff: int | None = None) -> dict[str, Any]:
+    """The PGM size fields that are set (``None`` keeps the default), as :class:`PGMConfig` keywords."""
+    return {k: v for k, v in {"d_model": d_model, "n_layers": n_layers, "d_ff": d_ff}.items() if v is not None}
+
+
+def check_pgm_size(size: dict[str, Any], n_heads: int = 4) -> None:
+    """
+    Refuse a PGM size that cannot be built, naming the field.
+
+    :param size: ``d_model`` / ``n_layers`` / ``d_ff`` values.
+    :param n_heads: Attention heads the width must be divisible by (``PGMConfig``'s default).
+    :raises ValueError: a value is not a positive integer, or ``d_model`` is not a multiple of ``n_heads``.
+    """
+    for name, value in size.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"the PGM's {name} must be a positive integer, got {value!r}")
+    if "d_model" in size and size["d_model"] % n_heads:
+        raise ValueError(f"the PGM's d_model must be a multiple of its {n_heads} attention heads, got {size['d_model']}")
+
+
 @dataclass(frozen=True)
 class DistillSettings:
     """
@@ -62,6 +82,9 @@ class DistillSettings:
     :param seed: Seed of collection, split and training.
     :param tau_fine: Fine-head threshold (``None``: PGMConfig's).
     :param tau_coarse: Coarse-head threshold (``None``: PGMConfig's).
+    :param d_model: PGM token width (``None``: PGMConfig's).
+    :param n_layers: PGM encoder layers (``None``: PGMConfig's).
+    :param d_ff: PGM feed-forward width (``None``: PGMConfig's).
     :param progress: Progress bars.
     """
 
@@ -77,6 +100,9 @@ class DistillSettings:
     seed: int = 0
     tau_fine: float | None = None
     tau_coarse: float | None = None
+    d_model: int | None = None
+    n_layers: int | None = None
+    d_ff: int | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -94,6 +120,7 @@ class DistillSettings:
             value = getattr(self, name)
             if value is not None and not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
+        check_pgm_size(pgm_size(self.d_model, self.n_layers, self.d_ff))
         if self.behaviour not in BEHAVIOURS and not Path(self.behaviour).is_file():
             raise ValueError(
                 f"behaviour must be one of {', '.join(BEHAVIOURS)} or an existing IQN checkpoint, got {self.behaviour!r}"
@@ -291,7 +318,8 @@ def run_distill(settings: DistillSettings) -> dict[str, Any]:
     ran += ["label"] * did
 
     # the thresholds only gate the trained model: they belong to the validate stage, not to training
-    pgm_cfg = {k: v for k, v in asdict(PGMConfig()).items() if k not in ("tau_fine", "tau_coarse")}
+    pgm_config = PGMConfig(**pgm_size(settings.d_model, settings.n_layers, settings.d_ff))
+    pgm_cfg = {k: v for k, v in asdict(pgm_config).items() if k not in ("tau_fine", "tau_coarse")}
     train_settings = TrainConfig(epochs=settings.epochs, seed=settings.seed)
     train_cfg = {
         "upstream": digest,
@@ -310,7 +338,7 @@ def run_distill(settings: DistillSettings) -> dict[str, Any]:
             train_set.actions,
             train_set.confidences,
             train_set.coarse_confidences,
-            PGMConfig(),
+            pgm_config,
             train_settings,
             progress=progress,
         )

@@ -19,6 +19,7 @@ from typing import Any
 
 from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config, shipped
 from sb3_guider.common.stages import config_hash, file_digest
+from sb3_guider.experiments.distillation import check_pgm_size
 
 STAGES = ("distill", "train", "safety", "evolve", "evaluate", "report")
 #: The evolve stage's search: ``ga`` (the paper's, ``guider evolve`` on one checkpoint) or ``mix`` (the low-noise
@@ -55,7 +56,19 @@ PRESET_SECTIONS: dict[str, set[str]] = {
 #: Optional sections: ``safety`` distils the privileged simulator teacher into a PGM with a safety head on the
 #: Phase-1 policy's own states (``guider distill --teacher simulator``); GUIDER then deploys its collision veto.
 OPTIONAL_SECTIONS: dict[str, set[str]] = {
-    "safety": {"snapshots", "rounds", "epochs", "alpha", "pos_weight", "seed", "checkpoint_seed", "veto_threshold"},
+    "safety": {
+        "snapshots",
+        "rounds",
+        "epochs",
+        "alpha",
+        "pos_weight",
+        "seed",
+        "checkpoint_seed",
+        "veto_threshold",
+        "d_model",
+        "n_layers",
+        "d_ff",
+    },
 }
 #: Table 3 rows and the ablations: label -> (evaluation registry name, the training run it needs or None).
 EVALUATED_METHODS: dict[str, tuple[str, str | None]] = {
@@ -91,6 +104,14 @@ def load_reproduce_preset(preset: str) -> tuple[dict[str, Any], Path]:
     return data, path
 
 
+def _check_safety_size(safety: dict[str, Any] | None, path: Path) -> None:
+    """The safety PGM's size keys, checked before any stage runs (a wrong one would fail hours in)."""
+    try:
+        check_pgm_size({k: v for k, v in (safety or {}).items() if k in ("d_model", "n_layers", "d_ff")})
+    except ValueError as error:
+        raise ValueError(f"--preset {path}: safety: {error}") from None
+
+
 def _check_preset(data: dict[str, Any], path: Path) -> None:
     """Check the sections and keys of a preset; resolve its per-environment files against ``path``'s folder."""
     where = f"--preset {path}"
@@ -119,6 +140,7 @@ def _check_preset(data: dict[str, Any], path: Path) -> None:
             )
     if "safety" in data and "pgm_iqn" not in algos:
         raise ValueError(f"--preset {path}: the safety stage distils on PGM-IQN's states: train.algos needs pgm_iqn")
+    _check_safety_size(data.get("safety"), path)
     for section, key in (("train", "config"), ("evaluate", "protocol")):
         per_env = data[section].get(key)
         if not isinstance(per_env, dict) or not set(per_env) <= set(ENVS) or not per_env:
@@ -259,6 +281,9 @@ def plan(
                 "alpha": "--alpha",
                 "pos_weight": "--safety-pos-weight",
                 "seed": "--seed",
+                "d_model": "--d-model",
+                "n_layers": "--n-layers",
+                "d_ff": "--d-ff",
             }
             argv += ["--no-progress", *_flags(safety, flags)]
             outputs = [folder / "pgm.pt", folder / "validation.json"]

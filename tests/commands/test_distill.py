@@ -36,6 +36,11 @@ def test_distill_end_to_end_skips_finished_stages_and_reruns_changed_ones(tmp_pa
     assert {f: (tmp_path / f).stat().st_mtime_ns for f in mtimes} == mtimes
     assert json.loads((tmp_path / "stages.json").read_text()) == stages
 
+    code, result, _ = _distill(tmp_path, capsys, "--epochs", "3", "--d-model", "16", "--n-layers", "2")  # train + validate
+    assert code == 0 and result["ran"] == ["train", "validate"]
+    config = PolicyGuidanceModel.load(tmp_path / "pgm.pt").config
+    assert (config.d_model, config.n_layers, config.d_ff) == (16, 2, 64)
+
     code, result, _ = _distill(tmp_path, capsys, "--epochs", "3")  # training changed: train + validate only
     assert code == 0 and result["ran"] == ["train", "validate"]
     assert (tmp_path / "snapshots.npz").stat().st_mtime_ns == mtimes["snapshots.npz"]
@@ -73,6 +78,8 @@ def test_summary_handles_empty_branches():
         (["--snapshots", "5"], "snapshots must be >= 10"),
         (["--epochs", "0"], "epochs must be >= 1"),
         (["--tau-fine", "1.5"], "tau_fine must be in [0, 1]"),
+        (["--d-model", "30"], "d_model must be a multiple of its 4 attention heads, got 30"),
+        (["--teacher", "simulator", "--d-ff", "0"], "d_ff must be a positive integer, got 0"),
     ],
 )
 def test_distill_bad_arguments_exit_2(tmp_path, capsys, extra, message):
