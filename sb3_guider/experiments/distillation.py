@@ -45,19 +45,26 @@ BEHAVIOURS = ("iapf", "random", "rvo", "planner")
 VALIDATION_SHARE = 0.2
 
 
+#: The :class:`PGMConfig` fields that set the PGM's size (``guider distill --d-model`` etc., a preset's ``safety`` keys).
+PGM_SIZE_KEYS = ("d_model", "n_layers", "d_ff")
+
+
 def pgm_size(d_model: int | None = None, n_layers: int | None = None, d_ff: int | None = None) -> dict[str, Any]:
     """The PGM size fields that are set (``None`` keeps the default), as :class:`PGMConfig` keywords."""
-    return {k: v for k, v in {"d_model": d_model, "n_layers": n_layers, "d_ff": d_ff}.items() if v is not None}
+    values = dict(zip(PGM_SIZE_KEYS, (d_model, n_layers, d_ff), strict=True))
+    return {k: v for k, v in values.items() if v is not None}
 
 
-def check_pgm_size(size: dict[str, Any], n_heads: int = 4) -> None:
+def check_pgm_size(size: dict[str, Any]) -> None:
     """
     Refuse a PGM size that cannot be built, naming the field.
 
     :param size: ``d_model`` / ``n_layers`` / ``d_ff`` values.
-    :param n_heads: Attention heads the width must be divisible by (``PGMConfig``'s default).
-    :raises ValueError: a value is not a positive integer, or ``d_model`` is not a multiple of ``n_heads``.
+    :raises ValueError: a value is not a positive integer, or ``d_model`` is not a multiple of the attention heads.
     """
+    from sb3_guider.guidance import PGMConfig
+
+    n_heads = PGMConfig.n_heads
     for name, value in size.items():
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"the PGM's {name} must be a positive integer, got {value!r}")

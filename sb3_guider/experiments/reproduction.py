@@ -19,7 +19,7 @@ from typing import Any
 
 from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config, shipped
 from sb3_guider.common.stages import config_hash, file_digest
-from sb3_guider.experiments.distillation import check_pgm_size
+from sb3_guider.experiments.distillation import PGM_SIZE_KEYS, check_pgm_size
 
 STAGES = ("distill", "train", "safety", "evolve", "evaluate", "report")
 #: The evolve stage's search: ``ga`` (the paper's, ``guider evolve`` on one checkpoint) or ``mix`` (the low-noise
@@ -65,9 +65,7 @@ OPTIONAL_SECTIONS: dict[str, set[str]] = {
         "seed",
         "checkpoint_seed",
         "veto_threshold",
-        "d_model",
-        "n_layers",
-        "d_ff",
+        *PGM_SIZE_KEYS,
     },
 }
 #: Table 3 rows and the ablations: label -> (evaluation registry name, the training run it needs or None).
@@ -107,7 +105,7 @@ def load_reproduce_preset(preset: str) -> tuple[dict[str, Any], Path]:
 def _check_safety_size(safety: dict[str, Any] | None, path: Path) -> None:
     """The safety PGM's size keys, checked before any stage runs (a wrong one would fail hours in)."""
     try:
-        check_pgm_size({k: v for k, v in (safety or {}).items() if k in ("d_model", "n_layers", "d_ff")})
+        check_pgm_size({k: v for k, v in (safety or {}).items() if k in PGM_SIZE_KEYS})
     except ValueError as error:
         raise ValueError(f"--preset {path}: safety: {error}") from None
 
@@ -281,9 +279,7 @@ def plan(
                 "alpha": "--alpha",
                 "pos_weight": "--safety-pos-weight",
                 "seed": "--seed",
-                "d_model": "--d-model",
-                "n_layers": "--n-layers",
-                "d_ff": "--d-ff",
+                **{key: "--" + key.replace("_", "-") for key in PGM_SIZE_KEYS},
             }
             argv += ["--no-progress", *_flags(safety, flags)]
             outputs = [folder / "pgm.pt", folder / "validation.json"]
