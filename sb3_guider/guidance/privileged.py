@@ -68,7 +68,9 @@ class PrivilegedDistillConfig:
     epsilon: float = 0.05
     epochs: int = 20
     seed: int = 0
-    pgm: dict[str, Any] = field(default_factory=lambda: {"d_model": 64, "n_layers": 2, "d_ff": 128, "safety_pos_weight": 20.0})
+    # PGMConfig's size (d_model 32, 1 layer): as good a veto as d_model 64 / 2 layers on Maritime and inside the
+    # 0.2 ms decision-time target (reports/guider/, "A safety PGM of the default size").
+    pgm: dict[str, Any] = field(default_factory=lambda: {"safety_pos_weight": 20.0})
     teacher: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

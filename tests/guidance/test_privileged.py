@@ -10,7 +10,7 @@ import pytest
 from guider_envs import ScenarioConfig
 from sb3_guider import IQN, MultiRobotReplayBuffer, MultiRobotVecEnv
 from sb3_guider.cli import main
-from sb3_guider.guidance import PolicyGuidanceModel
+from sb3_guider.guidance import PGMConfig, PolicyGuidanceModel
 from sb3_guider.guidance.privileged import PrivilegedDistillConfig, distill_privileged
 
 
@@ -88,6 +88,9 @@ def test_cli_passes_the_safety_pos_weight_and_refuses_a_bad_one(tmp_path, checkp
     monkeypatch.setattr("sb3_guider.guidance.privileged.distill_privileged", fake)
     argv = ["distill", "--teacher", "simulator", "--behaviour", checkpoint, "--out", str(tmp_path)]
     assert main([*argv, "--safety-pos-weight", "5"]) == 0
-    assert seen["config"].pgm["safety_pos_weight"] == 5.0 and seen["config"].pgm["d_model"] == 64
+    assert seen["config"].pgm["safety_pos_weight"] == 5.0
+    assert PGMConfig(**seen["config"].pgm).d_model == PGMConfig().d_model  # the default size unless asked
+    assert main([*argv, "--d-model", "64", "--n-layers", "2"]) == 0
+    assert PGMConfig(**seen["config"].pgm).d_model == 64 and seen["config"].pgm["n_layers"] == 2
     assert main([*argv, "--safety-pos-weight", "0"]) == 2
     assert "--safety-pos-weight must be > 0" in capsys.readouterr().err

@@ -31,6 +31,9 @@ safety:
   alpha: 0.25              # CVaR level the behaviour acts on while its states are collected
   seed: 0
   checkpoint_seed: 0       # whose PGM-IQN states are labelled
+  d_model: 32              # the PGM's default size: as good a veto as d64/2 layers (+6.2 pp TSR, 400 probe
+  n_layers: 1              # episodes on Maritime) and inside the 0.2 ms decision-time target (reports/guider/)
+  d_ff: 64
   veto_threshold: 0.5
 evolve:                    # the low-noise search (guider risk-search search), not the paper's GA on one checkpoint
   search: mix
