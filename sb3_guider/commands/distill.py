@@ -54,6 +54,10 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--safety-pos-weight", type=float, default=20.0, help="weight of a colliding (state, action) pair in the "
         "safety head's cross-entropy (simulator teacher; collisions are rare, 0.3-1 %% of the pairs)"
     )  # fmt: skip
+    parser.add_argument(
+        "--safety-target", choices=["doomed", "risk"], default="doomed", help="what the safety head learns (simulator "
+        "teacher): doomed, 1 where every continuation collides; risk, the share of continuations that collide"
+    )  # fmt: skip
     parser.add_argument("--llm-model", default="gpt-4o-mini", help="model of the llm teacher")
     parser.add_argument("--llm-base-url", default=None, help="OpenAI-compatible endpoint (e.g. http://localhost:11434/v1)")
     parser.add_argument("--llm-api-key-env", default="OPENAI_API_KEY", help="environment variable holding the API key")
@@ -98,6 +102,7 @@ def run_privileged(args: argparse.Namespace) -> dict[str, Any]:
         alpha=args.alpha,
         epochs=args.epochs,
         seed=args.seed,
+        safety_target=args.safety_target,
         pgm=pgm,
     )
     report = distill_privileged(args.out, args.behaviour, config, progress=not args.no_progress)

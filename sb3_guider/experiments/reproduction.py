@@ -20,6 +20,7 @@ from typing import Any
 from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config, shipped
 from sb3_guider.common.stages import config_hash, file_digest
 from sb3_guider.experiments.distillation import PGM_SIZE_KEYS, check_pgm_size
+from sb3_guider.guidance.privileged import SAFETY_TARGETS
 
 STAGES = ("distill", "train", "safety", "evolve", "evaluate", "report")
 #: The evolve stage's search: ``ga`` (the paper's, ``guider evolve`` on one checkpoint) or ``mix`` (the low-noise
@@ -62,6 +63,7 @@ OPTIONAL_SECTIONS: dict[str, set[str]] = {
         "epochs",
         "alpha",
         "pos_weight",
+        "target",
         "seed",
         "checkpoint_seed",
         "veto_threshold",
@@ -102,12 +104,15 @@ def load_reproduce_preset(preset: str) -> tuple[dict[str, Any], Path]:
     return data, path
 
 
-def _check_safety_size(safety: dict[str, Any] | None, path: Path) -> None:
-    """The safety PGM's size keys, checked before any stage runs (a wrong one would fail hours in)."""
+def _check_safety(safety: dict[str, Any] | None, path: Path) -> None:
+    """The safety PGM's size keys and target, checked before any stage runs (a wrong one would fail hours in)."""
     try:
         check_pgm_size({k: v for k, v in (safety or {}).items() if k in PGM_SIZE_KEYS})
     except ValueError as error:
         raise ValueError(f"--preset {path}: safety: {error}") from None
+    target = (safety or {}).get("target", "doomed")
+    if target not in SAFETY_TARGETS:
+        raise ValueError(f"--preset {path}: safety.target must be one of {list(SAFETY_TARGETS)}, got {target!r}")
 
 
 def _check_preset(data: dict[str, Any], path: Path) -> None:
@@ -138,7 +143,7 @@ def _check_preset(data: dict[str, Any], path: Path) -> None:
             )
     if "safety" in data and "pgm_iqn" not in algos:
         raise ValueError(f"--preset {path}: the safety stage distils on PGM-IQN's states: train.algos needs pgm_iqn")
-    _check_safety_size(data.get("safety"), path)
+    _check_safety(data.get("safety"), path)
     for section, key in (("train", "config"), ("evaluate", "protocol")):
         per_env = data[section].get(key)
         if not isinstance(per_env, dict) or not set(per_env) <= set(ENVS) or not per_env:
@@ -278,6 +283,7 @@ def plan(
                 "epochs": "--epochs",
                 "alpha": "--alpha",
                 "pos_weight": "--safety-pos-weight",
+                "target": "--safety-target",
                 "seed": "--seed",
                 **{key: "--" + key.replace("_", "-") for key in PGM_SIZE_KEYS},
             }

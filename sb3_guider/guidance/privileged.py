@@ -3,8 +3,10 @@
 Round ``r`` drives the behaviour policy (an IQN checkpoint acting on CVaR) through the scenario mix, with half of the
 worlds acting under a collision veto: the teacher's own flags in round 0, the safety head of round ``r - 1``'s PGM
 after that (the states of the policy that will be deployed). Every robot state is labelled by the
-:class:`~sb3_guider.guidance.SimulatorTeacher` (best action, confidences, per-action ``doomed`` flags), and the PGM of
-round ``r`` (fine, coarse and safety heads) is trained on the union of the labels of rounds ``0..r``. A held-out set
+:class:`~sb3_guider.guidance.SimulatorTeacher` (best action, confidences, per-action ``risk`` and ``doomed``), and the
+PGM of round ``r`` (fine, coarse and safety heads) is trained on the union of the labels of rounds ``0..r``; the safety
+head's target is ``safety_target``: the ``doomed`` flags (every continuation collides) or the ``risk`` share (the share
+of continuations that collide, a soft target). A held-out set
 is collected in every round with another seed; the final PGM is validated on the last round's (fine/coarse coverage
 and accuracy, and the safety head's Brier score, AUC and reliability).
 
@@ -39,6 +41,10 @@ def test_mix(world: str) -> list[ScenarioConfig]:
     return [ScenarioConfig(n_robots=r, n_obstacles=6, n_vortices=vortices, min_start_goal=40.0) for r in TEST_MIX_ROBOTS]
 
 
+#: Label arrays the safety head can learn (:attr:`PrivilegedDistillConfig.safety_target`).
+SAFETY_TARGETS = ("doomed", "risk")
+
+
 @dataclass(frozen=True)
 class PrivilegedDistillConfig:
     """
@@ -54,6 +60,11 @@ class PrivilegedDistillConfig:
     :param epsilon: Share of random actions while collecting.
     :param epochs: PGM training epochs per round.
     :param seed: Master seed (collection, training).
+    :param safety_target: What the safety head learns: ``"doomed"`` (1 where every continuation collides) or
+        ``"risk"`` (the share of continuations that collide). On Maritime the soft ``risk`` target made the better
+        veto (+12.5 pp GUIDER TSR on 400 probe episodes, ``reports/guider/``): its probability ranks the doomed
+        actions better and it also flags the actions most continuations of which collide. Either way the head is
+        validated against the ``doomed`` flags, the collisions the veto is there to prevent.
     :param pgm: :class:`~sb3_guider.guidance.PGMConfig` fields (the safety head is always on).
     :param teacher: :class:`~sb3_guider.guidance.SimulatorTeacherConfig` fields.
     """
@@ -68,6 +79,7 @@ class PrivilegedDistillConfig:
     epsilon: float = 0.05
     epochs: int = 20
     seed: int = 0
+    safety_target: str = "doomed"
     # PGMConfig's size (d_model 32, 1 layer): as good a veto as d_model 64 / 2 layers on Maritime and inside the
     # 0.2 ms decision-time target (reports/guider/, "A safety PGM of the default size").
     pgm: dict[str, Any] = field(default_factory=lambda: {"safety_pos_weight": 20.0})
@@ -84,6 +96,8 @@ class PrivilegedDistillConfig:
             raise ValueError(f"heldout_share must be in (0, 1], got {self.heldout_share}")
         if self.epochs < 1:
             raise ValueError(f"epochs must be >= 1, got {self.epochs}")
+        if self.safety_target not in SAFETY_TARGETS:
+            raise ValueError(f"safety_target must be one of {SAFETY_TARGETS}, got {self.safety_target!r}")
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -146,7 +160,8 @@ def distill_privileged(
             "behaviour": file_digest(behaviour),
             "teacher": teacher.identity,
             "scenarios": [asdict(s) for s in scenarios],
-            **{k: v for k, v in asdict(config).items() if k not in ("rounds", "epochs", "pgm")},
+            # what only trains (not what collects) stays out, so that a changed one reuses round 0's states
+            **{k: v for k, v in asdict(config).items() if k not in ("rounds", "epochs", "pgm", "safety_target")},
         }
     )
 
@@ -208,12 +223,14 @@ def distill_privileged(
                 config=pgm_config,
                 train=TrainConfig(epochs=config.epochs, seed=config.seed),
                 progress=progress,
-                doomed=data["doomed"],
+                doomed=data[config.safety_target],
             )
             result.model.save(pgm_path)
             return {"n_train": len(data["obs"]), "losses": result.losses}
 
         settings = {"upstream": upstream, "round": r, "pgm": asdict(pgm_config), "epochs": config.epochs}
+        if config.safety_target != "doomed":  # the default leaves the hashes of earlier runs as they were
+            settings["safety_target"] = config.safety_target
         upstream = run(f"train-{r}", settings, [pgm_path], train)
 
     last = config.rounds - 1

@@ -1,7 +1,7 @@
 # guider reproduce --preset guider: the paper preset plus what makes GUIDER's knowledge reach the deployed robots.
 # After Phase-1 training, the privileged simulator teacher (rollouts of every action in a copy of the true world)
 # labels the states of the first seed's PGM-IQN policy in DAgger rounds (guider distill --teacher simulator); the
-# PGM's safety head learns which actions lead to an unavoidable collision, and GUIDER deploys its collision veto
+# PGM's safety head learns how likely each action leads to a collision, and GUIDER deploys its collision veto
 # (an action whose predicted probability exceeds veto_threshold is taken out of the argmax). Table 3 then also has
 # GUIDER (w/o veto), IQN + veto and Ada-IQN + veto. Phase 2 is the low-noise search (evolve.search: mix): the
 # test's mix of conditions, two Phase-1 checkpoints, constants tuned by Optuna, finalists re-scored held-out.
@@ -28,6 +28,8 @@ safety:
   rounds: 2                # DAgger rounds: round 1 collects under round 0's veto, trains on both (120,000 states)
   epochs: 30
   pos_weight: 5            # weight of a colliding (state, action) pair: 0.3-0.6 % of the pairs collide
+  target: risk             # the safety head learns the share of continuations that collide, not only the doomed
+                           # flags: +12.5 pp GUIDER TSR as Maritime's veto on 400 probe episodes (reports/guider/)
   alpha: 0.25              # CVaR level the behaviour acts on while its states are collected
   seed: 0
   checkpoint_seed: 0       # whose PGM-IQN states are labelled
