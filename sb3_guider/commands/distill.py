@@ -65,15 +65,9 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of collection, split and training")
     parser.add_argument("--tau-fine", type=float, default=None, help="fine-head threshold (default: PGMConfig's)")
     parser.add_argument("--tau-coarse", type=float, default=None, help="coarse-head threshold (default: PGMConfig's)")
-    parser.add_argument(
-        "--d-model", type=int, default=None, help="PGM token width (default: PGMConfig's 32)"
-    )
-    parser.add_argument(
-        "--n-layers", type=int, default=None, help="PGM encoder layers (default: PGMConfig's 1)"
-    )
-    parser.add_argument(
-        "--d-ff", type=int, default=None, help="PGM feed-forward width (default: PGMConfig's 64)"
-    )
+    parser.add_argument("--d-model", type=int, default=None, help="PGM token width (default: PGMConfig's 32)")
+    parser.add_argument("--n-layers", type=int, default=None, help="PGM encoder layers (default: PGMConfig's 1)")
+    parser.add_argument("--d-ff", type=int, default=None, help="PGM feed-forward width (default: PGMConfig's 64)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=distill_main)
     return parser

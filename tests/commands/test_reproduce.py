@@ -362,8 +362,9 @@ def test_readme_table3_puts_the_paper_beside_the_run_and_gives_tsr_per_seed(tmp_
 
 def test_a_safety_section_adds_the_privileged_distillation_and_the_veto_rows(tmp_path):
     preset, _ = load_reproduce_preset(
-        str(_preset(tmp_path, safety={"snapshots": 300, "rounds": 2, "pos_weight": 5, "veto_threshold": 0.4, "d_model": 32}))
-    )
+        str(_preset(tmp_path, safety={"snapshots": 300, "rounds": 2, "pos_weight": 5, "veto_threshold": 0.4, "d_model": 32,
+                                    "target": "risk"}))
+    )  # fmt: skip
     units = {unit.key: unit for unit in plan(preset, tmp_path / "run", ["maritime"], [0], None)}
     safety = units["maritime/safety"]
     assert safety.argv[:3] == ["distill", "--teacher", "simulator"]
@@ -371,6 +372,7 @@ def test_a_safety_section_adds_the_privileged_distillation_and_the_veto_rows(tmp
     assert ["--rounds", "2"] == safety.argv[safety.argv.index("--rounds") : safety.argv.index("--rounds") + 2]
     assert safety.argv[safety.argv.index("--safety-pos-weight") + 1] == "5"
     assert safety.argv[safety.argv.index("--d-model") + 1] == "32" and "--n-layers" not in safety.argv
+    assert safety.argv[safety.argv.index("--safety-target") + 1] == "risk"
     argv = units["maritime/evaluate"].argv
     specs = [json.loads(argv[i + 1]) for i, a in enumerate(argv) if a == "--method-json"]
     by_label = {spec["label"]: spec for spec in specs}
@@ -391,6 +393,7 @@ def test_a_safety_section_adds_the_privileged_distillation_and_the_veto_rows(tmp
         ({"safety": 3}, "expected a mapping in 'safety'"),
         ({"safety": {"d_model": 30}}, "safety: the PGM's d_model must be a multiple of its 4 attention heads, got 30"),
         ({"safety": {"n_layers": 0}}, "safety: the PGM's n_layers must be a positive integer, got 0"),
+        ({"safety": {"target": "collided"}}, "safety.target must be one of ['doomed', 'risk'], got 'collided'"),
     ],
 )
 def test_bad_safety_sections_are_rejected(tmp_path, changes, message):

@@ -49,6 +49,13 @@ def test_rounds_write_their_files_and_a_rerun_skips_them(tmp_path, checkpoint):
     ran = [line.split(":")[0].split()[-1] for line in lines if "running" in line]
     assert ran == ["train-0", "collect-1", "train-1", "validate"]
 
+    lines.clear()  # the soft safety target only trains: round 0's states stand again
+    risk = config.__class__(**{**config.__dict__, "safety_target": "risk"})
+    distill_privileged(tmp_path, checkpoint, risk, scenarios, progress=False, log=lines.append)
+    ran = [line.split(":")[0].split()[-1] for line in lines if "running" in line]
+    assert ran == ["train-0", "collect-1", "train-1", "validate"]
+    assert json.loads((tmp_path / "stages.json").read_text())["train-0"]["config"]["safety_target"] == "risk"
+
 
 def test_a_second_round_added_to_a_finished_distillation_reuses_the_first(tmp_path, checkpoint):
     scenarios = [ScenarioConfig(n_robots=3, n_obstacles=3, n_vortices=2, min_start_goal=20.0)]
@@ -67,6 +74,8 @@ def test_a_second_round_added_to_a_finished_distillation_reuses_the_first(tmp_pa
 def test_bad_settings_are_refused(tmp_path, checkpoint):
     with pytest.raises(ValueError, match="rounds"):
         PrivilegedDistillConfig(rounds=0)
+    with pytest.raises(ValueError, match=r"safety_target must be one of \('doomed', 'risk'\), got 'all'"):
+        PrivilegedDistillConfig(safety_target="all")
     with pytest.raises(ValueError, match="behaviour"):
         distill_privileged(tmp_path, str(tmp_path / "nope.zip"), PrivilegedDistillConfig())
 
@@ -90,7 +99,8 @@ def test_cli_passes_the_safety_pos_weight_and_refuses_a_bad_one(tmp_path, checkp
     assert main([*argv, "--safety-pos-weight", "5"]) == 0
     assert seen["config"].pgm["safety_pos_weight"] == 5.0
     assert PGMConfig(**seen["config"].pgm).d_model == PGMConfig().d_model  # the default size unless asked
-    assert main([*argv, "--d-model", "64", "--n-layers", "2"]) == 0
+    assert main([*argv, "--d-model", "64", "--n-layers", "2", "--safety-target", "risk"]) == 0
+    assert seen["config"].safety_target == "risk"
     assert PGMConfig(**seen["config"].pgm).d_model == 64 and seen["config"].pgm["n_layers"] == 2
     assert main([*argv, "--safety-pos-weight", "0"]) == 2
     assert "--safety-pos-weight must be > 0" in capsys.readouterr().err
