@@ -55,8 +55,8 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
         "safety head's cross-entropy (simulator teacher; collisions are rare, 0.3-1 %% of the pairs)"
     )  # fmt: skip
     parser.add_argument(
-        "--safety-target", choices=["doomed", "risk"], default="doomed", help="what the safety head learns (simulator "
-        "teacher): doomed, 1 where every continuation collides; risk, the share of continuations that collide"
+        "--safety-target", choices=["doomed", "risk"], default="risk", help="what the safety head learns (simulator "
+        "teacher): risk, the share of continuations that collide; doomed, 1 where every continuation collides"
     )  # fmt: skip
     parser.add_argument("--llm-model", default="gpt-4o-mini", help="model of the llm teacher")
     parser.add_argument("--llm-base-url", default=None, help="OpenAI-compatible endpoint (e.g. http://localhost:11434/v1)")

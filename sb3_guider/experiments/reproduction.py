@@ -110,7 +110,7 @@ def _check_safety(safety: dict[str, Any] | None, path: Path) -> None:
         check_pgm_size({k: v for k, v in (safety or {}).items() if k in PGM_SIZE_KEYS})
     except ValueError as error:
         raise ValueError(f"--preset {path}: safety: {error}") from None
-    target = (safety or {}).get("target", "doomed")
+    target = (safety or {}).get("target", "risk")
     if target not in SAFETY_TARGETS:
         raise ValueError(f"--preset {path}: safety.target must be one of {list(SAFETY_TARGETS)}, got {target!r}")
 

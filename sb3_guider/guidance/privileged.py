@@ -62,7 +62,7 @@ class PrivilegedDistillConfig:
     :param seed: Master seed (collection, training).
     :param safety_target: What the safety head learns: ``"doomed"`` (1 where every continuation collides) or
         ``"risk"`` (the share of continuations that collide). On Maritime the soft ``risk`` target made the better
-        veto (+12.5 pp GUIDER TSR on 400 probe episodes, ``reports/guider/``): its probability ranks the doomed
+        veto (+12.5 pp GUIDER TSR on 400 probe episodes, ``reports/guider/``), hence the default: it ranks the doomed
         actions better and it also flags the actions most continuations of which collide. Either way the head is
         validated against the ``doomed`` flags, the collisions the veto is there to prevent.
     :param pgm: :class:`~sb3_guider.guidance.PGMConfig` fields (the safety head is always on).
@@ -79,7 +79,7 @@ class PrivilegedDistillConfig:
     epsilon: float = 0.05
     epochs: int = 20
     seed: int = 0
-    safety_target: str = "doomed"
+    safety_target: str = "risk"
     # PGMConfig's size (d_model 32, 1 layer): as good a veto as d_model 64 / 2 layers on Maritime and inside the
     # 0.2 ms decision-time target (reports/guider/, "A safety PGM of the default size").
     pgm: dict[str, Any] = field(default_factory=lambda: {"safety_pos_weight": 20.0})
@@ -229,7 +229,7 @@ def distill_privileged(
             return {"n_train": len(data["obs"]), "losses": result.losses}
 
         settings = {"upstream": upstream, "round": r, "pgm": asdict(pgm_config), "epochs": config.epochs}
-        if config.safety_target != "doomed":  # the default leaves the hashes of earlier runs as they were
+        if config.safety_target != "doomed":  # the doomed flags (the first target) keep earlier runs' hashes
             settings["safety_target"] = config.safety_target
         upstream = run(f"train-{r}", settings, [pgm_path], train)
 

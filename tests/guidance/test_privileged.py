@@ -49,12 +49,13 @@ def test_rounds_write_their_files_and_a_rerun_skips_them(tmp_path, checkpoint):
     ran = [line.split(":")[0].split()[-1] for line in lines if "running" in line]
     assert ran == ["train-0", "collect-1", "train-1", "validate"]
 
-    lines.clear()  # the soft safety target only trains: round 0's states stand again
-    risk = config.__class__(**{**config.__dict__, "safety_target": "risk"})
-    distill_privileged(tmp_path, checkpoint, risk, scenarios, progress=False, log=lines.append)
+    assert json.loads((tmp_path / "stages.json").read_text())["train-0"]["config"]["safety_target"] == "risk"
+    lines.clear()  # the safety target only trains: round 0's states stand again
+    doomed = config.__class__(**{**config.__dict__, "safety_target": "doomed"})
+    distill_privileged(tmp_path, checkpoint, doomed, scenarios, progress=False, log=lines.append)
     ran = [line.split(":")[0].split()[-1] for line in lines if "running" in line]
     assert ran == ["train-0", "collect-1", "train-1", "validate"]
-    assert json.loads((tmp_path / "stages.json").read_text())["train-0"]["config"]["safety_target"] == "risk"
+    assert "safety_target" not in json.loads((tmp_path / "stages.json").read_text())["train-0"]["config"]
 
 
 def test_a_second_round_added_to_a_finished_distillation_reuses_the_first(tmp_path, checkpoint):
@@ -99,8 +100,9 @@ def test_cli_passes_the_safety_pos_weight_and_refuses_a_bad_one(tmp_path, checkp
     assert main([*argv, "--safety-pos-weight", "5"]) == 0
     assert seen["config"].pgm["safety_pos_weight"] == 5.0
     assert PGMConfig(**seen["config"].pgm).d_model == PGMConfig().d_model  # the default size unless asked
-    assert main([*argv, "--d-model", "64", "--n-layers", "2", "--safety-target", "risk"]) == 0
-    assert seen["config"].safety_target == "risk"
+    assert seen["config"].safety_target == "risk"  # the soft target unless asked
+    assert main([*argv, "--d-model", "64", "--n-layers", "2", "--safety-target", "doomed"]) == 0
+    assert seen["config"].safety_target == "doomed"
     assert PGMConfig(**seen["config"].pgm).d_model == 64 and seen["config"].pgm["n_layers"] == 2
     assert main([*argv, "--safety-pos-weight", "0"]) == 2
     assert "--safety-pos-weight must be > 0" in capsys.readouterr().err
