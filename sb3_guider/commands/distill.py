@@ -55,7 +55,7 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
         "safety head's cross-entropy (simulator teacher; collisions are rare, 0.3-1 %% of the pairs)"
     )  # fmt: skip
     parser.add_argument(
-        "--safety-target", choices=["doomed", "risk"], default="risk", help="what the safety head learns (simulator "
+        "--safety-target", choices=["risk", "doomed"], default="risk", help="what the safety head learns (simulator "
         "teacher): risk, the share of continuations that collide; doomed, 1 where every continuation collides"
     )  # fmt: skip
     parser.add_argument("--llm-model", default="gpt-4o-mini", help="model of the llm teacher")

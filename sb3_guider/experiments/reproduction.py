@@ -20,7 +20,7 @@ from typing import Any
 from sb3_guider.common.resources import check_keys, read_yaml_mapping, resolve_config, shipped
 from sb3_guider.common.stages import config_hash, file_digest
 from sb3_guider.experiments.distillation import PGM_SIZE_KEYS, check_pgm_size
-from sb3_guider.guidance.privileged import SAFETY_TARGETS
+from sb3_guider.guidance.privileged import SAFETY_TARGETS, PrivilegedDistillConfig
 
 STAGES = ("distill", "train", "safety", "evolve", "evaluate", "report")
 #: The evolve stage's search: ``ga`` (the paper's, ``guider evolve`` on one checkpoint) or ``mix`` (the low-noise
@@ -110,7 +110,7 @@ def _check_safety(safety: dict[str, Any] | None, path: Path) -> None:
         check_pgm_size({k: v for k, v in (safety or {}).items() if k in PGM_SIZE_KEYS})
     except ValueError as error:
         raise ValueError(f"--preset {path}: safety: {error}") from None
-    target = (safety or {}).get("target", "risk")
+    target = (safety or {}).get("target", PrivilegedDistillConfig.safety_target)
     if target not in SAFETY_TARGETS:
         raise ValueError(f"--preset {path}: safety.target must be one of {list(SAFETY_TARGETS)}, got {target!r}")
 
