@@ -37,6 +37,9 @@ def add_risk_search_parser(subparsers: argparse._SubParsersAction) -> argparse.A
     search.add_argument("--heldout-trials", type=int, default=4, help="seeds of the held-out re-score")
     search.add_argument("--finalists", type=int, default=3, help="evolved programs re-scored held-out")
     search.add_argument("--max-steps", type=int, default=360, help="step cap of an episode (the test's 360)")
+    veto_help = "a pgm.pt with a safety head: every episode is played under its collision veto (GUIDER's deployed form)"
+    search.add_argument("--veto", default=None, help=veto_help)
+    search.add_argument("--veto-threshold", type=float, default=0.5, help="collision probability the veto acts above")
     proof = commands.add_parser(
         "prove", formatter_class=shown, help="the evolved program against Ada, the best constant and ART on test scenarios"
     )
@@ -50,6 +53,8 @@ def add_risk_search_parser(subparsers: argparse._SubParsersAction) -> argparse.A
     proof.add_argument("--offset", type=int, default=0, help="first test seed per condition (a replication)")
     proof.add_argument("--no-art", action="store_true", help="leave ART-IQN out")
     proof.add_argument("--name", default="proof.json", help="file name of the result in --out")
+    proof.add_argument("--veto", default=None, help=veto_help + " (default: the search's, with --search)")
+    proof.add_argument("--veto-threshold", type=float, default=None, help="default: the search's, else 0.5")
     parser.set_defaults(func=risk_search_main)
     return parser
 
@@ -62,15 +67,19 @@ def risk_search_main(args: argparse.Namespace) -> int:
         run_search(
             args.env, args.checkpoints, args.out, args.population, args.generations, args.seed, args.tuning_trials,
             args.sampler, args.target_se, args.min_trials, args.max_trials, args.heldout_trials, args.finalists,
-            max_steps=args.max_steps,
+            max_steps=args.max_steps, veto=args.veto, veto_threshold=args.veto_threshold,
         )  # fmt: skip
     else:
         from pathlib import Path
 
         program = Path(args.program).read_text() if args.program else None
-        constant = args.constant
+        constant, veto, threshold = args.constant, args.veto, args.veto_threshold
         if args.search is not None:
-            finals = json.loads((Path(args.search) / "search.json").read_text())["finalists"]
+            search = json.loads((Path(args.search) / "search.json").read_text())
+            finals = search["finalists"]
+            searched_veto = search.get("veto") or {}
+            veto = veto or searched_veto.get("pgm")
+            threshold = threshold if threshold is not None else searched_veto.get("threshold")
             by_name = {f["name"]: f for f in finals["finalists"]}
             program = program or by_name[finals["winner"]]["source"]
             if constant is None and "best-constant" in by_name:
@@ -79,7 +88,7 @@ def risk_search_main(args: argparse.Namespace) -> int:
             raise ValueError("give --program and --constant, or --search with a finished search")
         result = prove(
             args.env, program, float(constant), args.checkpoints, args.trials, args.out, args.offset, not args.no_art,
-            args.name,
+            args.name, veto, 0.5 if threshold is None else float(threshold),
         )  # fmt: skip
         print(dumps({"table": result["table"], "evolved_minus": result["evolved_minus"]}))
     return 0

@@ -51,6 +51,7 @@ PRESET_SECTIONS: dict[str, set[str]] = {
         "max_trials",
         "heldout_trials",
         "finalists",
+        "veto",
     },
     "evaluate": {"protocol", "trials", "workers", "chunk_size"},
 }
@@ -115,6 +116,27 @@ def _check_safety(safety: dict[str, Any] | None, path: Path) -> None:
         raise ValueError(f"--preset {path}: safety.target must be one of {list(SAFETY_TARGETS)}, got {target!r}")
 
 
+def _check_evolve(data: dict[str, Any], seeds: list[int], path: Path) -> None:
+    """The evolve section's search, its checkpoints and whether it plays under the safety stage's veto."""
+    search = data["evolve"].setdefault("search", "ga")
+    if search not in EVOLVE_SEARCHES:
+        raise ValueError(f"--preset {path}: evolve.search must be one of {list(EVOLVE_SEARCHES)}, got {search!r}")
+    if search == "mix":  # the search plays >= 2 training seeds, by default the first two
+        searched = data["evolve"].setdefault("checkpoint_seeds", seeds[:2])
+        if not isinstance(searched, list) or len(set(searched)) < 2 or not set(searched) <= set(seeds):
+            raise ValueError(
+                f"--preset {path}: evolve.search: mix needs checkpoint_seeds, >= 2 of the seeds {seeds}; got {searched!r}"
+            )
+    veto = data["evolve"].setdefault("veto", False)
+    if not isinstance(veto, bool):
+        raise ValueError(f"--preset {path}: evolve.veto must be true or false, got {veto!r}")
+    if veto and (search != "mix" or "safety" not in data):
+        raise ValueError(
+            f"--preset {path}: evolve.veto plays the search under the safety stage's veto: it needs evolve.search: mix"
+            " and a safety section"
+        )
+
+
 def _check_preset(data: dict[str, Any], path: Path) -> None:
     """Check the sections and keys of a preset; resolve its per-environment files against ``path``'s folder."""
     where = f"--preset {path}"
@@ -132,15 +154,7 @@ def _check_preset(data: dict[str, Any], path: Path) -> None:
     if not isinstance(algos, list) or not set(algos) <= set(ALGORITHMS) or not algos:
         raise ValueError(f"--preset {path}: train.algos must be a list drawn from {list(ALGORITHMS)}, got {algos!r}")
     data["train"]["algos"] = algos
-    search = data["evolve"].setdefault("search", "ga")
-    if search not in EVOLVE_SEARCHES:
-        raise ValueError(f"--preset {path}: evolve.search must be one of {list(EVOLVE_SEARCHES)}, got {search!r}")
-    if search == "mix":  # the search plays >= 2 training seeds, by default the first two
-        searched = data["evolve"].setdefault("checkpoint_seeds", seeds[:2])
-        if not isinstance(searched, list) or len(set(searched)) < 2 or not set(searched) <= set(seeds):
-            raise ValueError(
-                f"--preset {path}: evolve.search: mix needs checkpoint_seeds, >= 2 of the seeds {seeds}; got {searched!r}"
-            )
+    _check_evolve(data, seeds, path)
     if "safety" in data and "pgm_iqn" not in algos:
         raise ValueError(f"--preset {path}: the safety stage distils on PGM-IQN's states: train.algos needs pgm_iqn")
     _check_safety(data.get("safety"), path)
@@ -297,7 +311,7 @@ def plan(
         if evolve["search"] == "mix":
             program = folder / "winner" / "best_risk_alpha.py"
             models = [_run_folder(out, env, phase1_algo, s) / "final_model.zip" for s in evolve["checkpoint_seeds"]]
-            units.append(_search_unit(env, folder, program, evolve, models, out))
+            units.append(_search_unit(env, folder, program, evolve, models, out, veto if evolve.get("veto") else {}))
         else:
             program = folder / "best_risk_alpha.py"
             phase1 = _run_folder(out, env, phase1_algo, evolve.get("checkpoint_seed", preset["seeds"][0]))
@@ -361,10 +375,16 @@ def _ga_unit(env: str, folder: Path, evolve: dict[str, Any], phase1_model: Path,
     return Unit(f"{env}/evolve", "evolve", argv, [phase1_model], outputs, folder, compare, out=out)
 
 
-def _search_unit(env: str, folder: Path, program: Path, evolve: dict[str, Any], models: list[Path], out: Path) -> Unit:
-    """The low-noise search (``guider risk-search search``) on several Phase-1 checkpoints; its held-out re-score
-    names the winner, so it needs no comparison afterwards."""
+def _search_unit(
+    env: str, folder: Path, program: Path, evolve: dict[str, Any], models: list[Path], out: Path, veto: dict[str, Any]
+) -> Unit:
+    """The low-noise search (``guider risk-search search``) on several Phase-1 checkpoints, under the safety stage's
+    veto when ``veto`` names it; its held-out re-score names the winner, so it needs no comparison afterwards."""
     argv = ["risk-search", "search", "--env", env, "--checkpoints", *map(str, models), "--out", str(folder)]
+    inputs = list(models)
+    if veto:  # the flags only then, so a search without the veto keeps its configuration hash
+        argv += ["--veto", veto["veto"], "--veto-threshold", str(veto["veto_threshold"])]
+        inputs.append(Path(veto["veto"]))
     flags = {
         "population": "--population",
         "generations": "--generations",
@@ -377,7 +397,7 @@ def _search_unit(env: str, folder: Path, program: Path, evolve: dict[str, Any], 
         "max_steps": "--max-steps",
     }
     outputs = [program, folder / "search.json"]
-    return Unit(f"{env}/evolve", "evolve", argv + _flags(evolve, flags), models, outputs, folder, out=out)
+    return Unit(f"{env}/evolve", "evolve", argv + _flags(evolve, flags), inputs, outputs, folder, out=out)
 
 
 def _evolution_lines(evolve: Path, out: Path, section: dict[str, Any]) -> list[str]:
@@ -386,7 +406,7 @@ def _evolution_lines(evolve: Path, out: Path, section: dict[str, Any]) -> list[s
     if (evolve / "search.json").is_file() and (evolve / "winner" / "best_risk_alpha.py").is_file():
         lines += ["```python", (evolve / "winner" / "best_risk_alpha.py").read_text().rstrip(), "```", ""]
         search = json.loads((evolve / "search.json").read_text())
-        section["evolution"] = {k: search.get(k) for k in ("candidates_played", "discarded_share", "search_seconds")}
+        section["evolution"] = {k: search.get(k) for k in ("candidates_played", "discarded_share", "search_seconds", "veto")}
         section["finalists"] = search["finalists"]
         lines += [_finalists_table(search), ""]
         if (evolve / "fitness_curve.png").is_file():
@@ -414,8 +434,11 @@ def _finalists_table(search: dict[str, Any]) -> str:
     """The low-noise search's held-out re-score: every finalist against Ada's rule, paired on the same episodes."""
     finals = search["finalists"]
     paired = finals.get("paired_vs_reference", {})
+    veto = search.get("veto")
+    played_under = "" if not veto else f" under the collision veto (threshold {veto['threshold']:g})"
     rows = [
-        f"Low-noise search: {search['candidates_played']} candidates played in {search['search_seconds']:.0f} s, "
+        f"Low-noise search: {search['candidates_played']} candidates played{played_under} in "
+        f"{search['search_seconds']:.0f} s, "
         f"{100 * float(search.get('discarded_share') or 0.0):.1f} % discarded; winner of the held-out re-score: "
         f"**{finals['winner']}**.",
         "",

@@ -171,14 +171,29 @@ class EpisodeRunner:
     :param checkpoints: Phase-1 IQN checkpoints (``>= 2`` different training seeds for the search).
     :param scenarios: The scenario set.
     :param device: Torch device.
+    :param veto: A ``pgm.pt`` with a safety head whose collision veto acts in every episode (GUIDER's deployed form,
+        so candidates are ranked as they will be deployed), or ``None``.
+    :param veto_threshold: Collision probability above which the veto takes an action out of the argmax.
     """
 
-    def __init__(self, checkpoints: Sequence[str], scenarios: ScenarioSet, device: str = "cpu") -> None:
+    def __init__(
+        self,
+        checkpoints: Sequence[str],
+        scenarios: ScenarioSet,
+        device: str = "cpu",
+        veto: str | None = None,
+        veto_threshold: float = 0.5,
+    ) -> None:
+        from sb3_guider.evaluation.methods import make_veto
+
         if not checkpoints:
             raise ValueError("give at least one Phase-1 checkpoint")
         self.checkpoints = [str(c) for c in checkpoints]
         self.scenarios = scenarios
         self.device = device
+        self.veto = None if veto is None else str(veto)
+        self.veto_threshold = float(veto_threshold)
+        self._veto = make_veto(self.veto, self.veto_threshold)  # a missing file or a PGM without safety head: now
         self._models: dict[str, Any] = {}
         self._worlds: dict[str, Any] = {}
 
@@ -213,7 +228,7 @@ class EpisodeRunner:
         scores, tsr, cr, times = [], [], [], []
         try:
             for checkpoint in self.checkpoints:
-                method = RiskAdaptedModel(self._model(checkpoint), make_adapter())
+                method = RiskAdaptedModel(self._model(checkpoint), make_adapter(), self._veto)
                 for condition in self.scenarios.conditions():
                     world = self._world(condition)
                     cap = condition.max_steps * world.physics.decision_period
@@ -236,7 +251,10 @@ class EpisodeRunner:
 
     def describe(self) -> dict[str, Any]:
         """JSON form."""
-        return {"checkpoints": self.checkpoints, "scenarios": self.scenarios.describe()}
+        described: dict[str, Any] = {"checkpoints": self.checkpoints, "scenarios": self.scenarios.describe()}
+        if self.veto is not None:  # absent without a veto, so searches of earlier versions resume
+            described["veto"] = {"pgm": self.veto, "threshold": self.veto_threshold}
+        return described
 
 
 # --------------------------------------------------------------------------------------------- behaviour
@@ -690,6 +708,8 @@ def run_search(
     finalists: int = 3,
     progress: Callable[[str], None] | None = print,
     max_steps: int = 360,
+    veto: str | None = None,
+    veto_threshold: float = 0.5,
 ) -> dict[str, Any]:
     """
     The whole search: pilot (measured noise chooses the episodes), GA over structure with tuned constants, held-out
@@ -710,6 +730,9 @@ def run_search(
     :param finalists: Evolved programs re-scored (besides Ada's rule and the best constant).
     :param progress: Where progress lines go.
     :param max_steps: Step cap of every episode (the test's 360; shorter only for smoke runs).
+    :param veto: A ``pgm.pt`` with a safety head: every episode (pilot, search, held-out) is played under its
+        collision veto, as GUIDER deploys the winner; ``None`` plays without one.
+    :param veto_threshold: The veto's threshold.
     """
     from pathlib import Path
 
@@ -726,12 +749,16 @@ def run_search(
     if len(set(checkpoints)) < 2:
         raise ValueError("the search needs >= 2 Phase-1 checkpoints (different training seeds)")
     started = time.perf_counter()
+
+    def runner_on(scenarios: ScenarioSet) -> EpisodeRunner:
+        return EpisodeRunner(checkpoints, scenarios, veto=veto, veto_threshold=veto_threshold)
+
     # 1. Pilot: the noise of a paired difference on the search scenarios chooses the number of seeds.
     pilot_path = folder / "noise.json"
     if pilot_path.exists():
         noise = json.loads(pilot_path.read_text())
     else:
-        pilot = EpisodeRunner(checkpoints, ScenarioSet(world, min_trials, max_steps=max_steps))
+        pilot = runner_on(ScenarioSet(world, min_trials, max_steps=max_steps))
         ada = pilot.run(lambda: AdaRisk())
         constant = pilot.run(lambda: ConstantRisk(0.25))
         diff = ada.scores - constant.scores
@@ -753,7 +780,7 @@ def run_search(
         pilot_path.write_text(json.dumps(noise, indent=2))
     say(f"noise: {noise}")
     validator = CachedValidator(workers=1)
-    runner = EpisodeRunner(checkpoints, ScenarioSet(world, int(noise["trials_per_condition"]), max_steps=max_steps))
+    runner = runner_on(ScenarioSet(world, int(noise["trials_per_condition"]), max_steps=max_steps))
     tuner = ConstantTuner(runner, tuning_trials, sampler, seed, validator, max_constants=5)
     fitness = MixFitness(runner, tuner, cache=str(folder / "behaviours.jsonl"))
     config = EvolutionConfig(population=population, generations=generations, elites=1, seed=seed)
@@ -795,7 +822,7 @@ def run_search(
     if constants:
         chosen["best-constant"] = (constants[0].source, constants[0].fitness)
     chosen["ada"] = (ADA_PROGRAM, None)
-    heldout = EpisodeRunner(checkpoints, ScenarioSet(world, heldout_trials, block=HELDOUT_BLOCK, max_steps=max_steps))
+    heldout = runner_on(ScenarioSet(world, heldout_trials, block=HELDOUT_BLOCK, max_steps=max_steps))
     finals = rescore_finalists(chosen, heldout, reference="ada")
     total_seconds = time.perf_counter() - started
     winner = dict(chosen)[finals["winner"]][0]
@@ -803,6 +830,7 @@ def run_search(
     (folder / "winner" / "best_risk_alpha.py").write_text(f"# winner of the held-out re-score: {finals['winner']}\n" + winner)
     summary = {
         "world": world,
+        "veto": None if veto is None else {"pgm": str(veto), "threshold": float(veto_threshold)},
         "noise": noise,
         "search_seconds": round(search_seconds, 1),
         "total_seconds": round(total_seconds, 1),
@@ -876,6 +904,8 @@ def prove(
     offset: int = 0,
     with_art: bool = True,
     filename: str = "proof.json",
+    veto: str | None = None,
+    veto_threshold: float = 0.5,
 ) -> dict[str, Any]:
     """
     The final comparison on the world's test scenarios (``EVALUATION_SEEDS``, the test protocol's seed blocks):
@@ -891,6 +921,8 @@ def prove(
     :param offset: First test seed per condition (a replication on further seeds).
     :param with_art: Include ART-IQN's forecaster.
     :param filename: File name of the result in ``out``.
+    :param veto: A ``pgm.pt`` with a safety head whose collision veto acts for every rule (GUIDER's deployed form).
+    :param veto_threshold: The veto's threshold.
     """
     from pathlib import Path
 
@@ -908,7 +940,7 @@ def prove(
         del methods["art"]
     per_checkpoint: dict[str, list[Episodes]] = {name: [] for name in methods}
     for checkpoint in checkpoints:
-        runner = EpisodeRunner([checkpoint], scenarios)
+        runner = EpisodeRunner([checkpoint], scenarios, veto=veto, veto_threshold=veto_threshold)
         for name, make in methods.items():
             per_checkpoint[name].append(runner.run(make))
     scores = {name: np.concatenate([e.scores for e in runs]) for name, runs in per_checkpoint.items()}
@@ -924,6 +956,7 @@ def prove(
         "world": world,
         "scenarios": scenarios.describe(),
         "checkpoints": list(checkpoints),
+        "veto": None if veto is None else {"pgm": str(veto), "threshold": float(veto_threshold)},
         "episodes_per_method": len(scores["evolved"]),
         "table": table,
         "evolved_minus": paired,

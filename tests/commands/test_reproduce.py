@@ -204,6 +204,9 @@ def test_a_stage_whose_inputs_are_missing_names_what_to_run_first(tmp_path, caps
         ({"evolve": {"search": "random"}}, "evolve.search must be one of ['ga', 'mix']"),
         ({"evolve": {"search": "mix"}}, "evolve.search: mix needs checkpoint_seeds, >= 2 of the seeds [0]"),
         ({"seeds": [0, 1], "evolve": {"search": "mix", "checkpoint_seeds": [0, 3]}}, ">= 2 of the seeds [0, 1]"),
+        ({"seeds": [0, 1], "evolve": {"search": "mix", "veto": True}}, "it needs evolve.search: mix and a safety section"),
+        ({"evolve": {"veto": True}, "safety": {"rounds": 1}}, "it needs evolve.search: mix and a safety section"),
+        ({"evolve": {"veto": "yes"}}, "evolve.veto must be true or false, got 'yes'"),
     ],
 )
 def test_bad_presets_are_rejected_with_the_problem_named(tmp_path, changes, message):
@@ -383,6 +386,22 @@ def test_a_safety_section_adds_the_privileged_distillation_and_the_veto_rows(tmp
     assert Path(pgm) in units["maritime/evaluate"].inputs
     plain, _ = load_reproduce_preset(str(_preset(tmp_path)))
     assert "maritime/safety" not in {unit.key for unit in plan(plain, tmp_path / "run", ["maritime"], [0], None)}
+
+
+def test_evolve_veto_plays_the_search_under_the_safety_stages_veto(tmp_path):
+    def search_unit(veto):
+        evolve = {**MIX_SEARCH, "veto": veto}
+        preset, _ = load_reproduce_preset(
+            str(_preset(tmp_path, seeds=[0, 1], evolve=evolve, safety={"snapshots": 300, "veto_threshold": 0.4}))
+        )
+        return {unit.key: unit for unit in plan(preset, tmp_path / "run", ["maritime"], [0, 1], None)}["maritime/evolve"]
+
+    vetoed, plain = search_unit(True), search_unit(False)
+    pgm = tmp_path / "run" / "maritime" / "safety" / "pgm.pt"
+    assert vetoed.argv[vetoed.argv.index("--veto") + 1] == str(pgm)
+    assert vetoed.argv[vetoed.argv.index("--veto-threshold") + 1] == "0.4"
+    assert pgm in vetoed.inputs  # a new safety head is a new search
+    assert "--veto" not in plain.argv and pgm not in plain.inputs  # without it the configuration hash is the old one
 
 
 @pytest.mark.parametrize(

@@ -180,6 +180,39 @@ def test_episode_runner_plays_every_candidate_on_the_same_episodes(checkpoint):
     assert len(rich.scores) == 4
 
 
+class _OnlyLastAction:
+    """A collision risk that flags every action but the last, so under its veto every decision is action 8."""
+
+    def collision_probability(self, observation):
+        probability = np.ones((len(observation), 9))
+        probability[:, 8] = 0.0
+        return probability
+
+
+def test_episode_runner_plays_under_a_veto_when_given_one(checkpoint, tmp_path):
+    from sb3_guider.guidance.pgm import PGMConfig, PolicyGuidanceModel
+    from sb3_guider.guidance.veto import SafetyVeto
+
+    scenarios = ScenarioSet("maritime", 1, robots=(3,), max_steps=30)
+    pgm = str(PolicyGuidanceModel(PGMConfig(safety_head=True)).save(tmp_path / "pgm.pt"))
+    runner = EpisodeRunner([checkpoint], scenarios, veto=pgm, veto_threshold=0.4)
+    assert runner.describe()["veto"] == {"pgm": pgm, "threshold": 0.4}
+    assert "veto" not in EpisodeRunner([checkpoint], scenarios).describe()  # old searches' settings still match
+    chosen = []
+
+    class RecordingVeto(SafetyVeto):
+        def __call__(self, obs, q_values):
+            values = super().__call__(obs, q_values)
+            chosen.extend(values.argmax(dim=1).tolist())
+            return values
+
+    runner._veto = RecordingVeto(_OnlyLastAction(), 0.5)  # the veto the runner hands to every episode
+    runner.run_program(ADA_PROGRAM)
+    assert chosen and set(chosen) == {8} and runner._veto.decisions == len(chosen)
+    with pytest.raises(ValueError, match="no safety head"):
+        EpisodeRunner([checkpoint], scenarios, veto=str(PolicyGuidanceModel(PGMConfig()).save(tmp_path / "plain.pt")))
+
+
 @pytest.mark.slow
 def test_a_function_that_fails_at_deployment_never_stops_an_evaluation(checkpoint):
     from sb3_guider.common.risk_adapters import AdaRisk

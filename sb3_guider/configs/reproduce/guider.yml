@@ -49,6 +49,7 @@ evolve:                    # the low-noise search (guider risk-search search), n
   finalists: 3
   max_steps: 360
   seed: 0
+  veto: true               # every candidate plays under the safety stage's veto, as GUIDER deploys the winner
 evaluate:
   protocol: {maritime: ../eval/maritime.yml, terrestrial: ../eval/terrestrial.yml}
   trials: 100
