@@ -45,6 +45,10 @@ STAGES_NAME = "stages.json"
 PARTS_SUFFIX = ".parts"
 #: Lines per gzipped part.
 PART_LINES = 200
+#: Suffixes of the collected files whose machine paths are made portable (commands, reports, stage logs).
+PORTABLE_SUFFIXES = frozenset({".md", ".json"})
+#: What the run folder's absolute path becomes in them (the reports' commands read ``--out RUN``).
+RUN_PLACEHOLDER = "RUN"
 
 
 class RestoreConflict(FileExistsError):
@@ -119,6 +123,31 @@ def _kept(relative: Path, models: bool) -> bool:
     return relative.suffix in KEPT_SUFFIXES or relative.name in KEPT_NAMES or (models and relative.name == MODEL_NAME)
 
 
+def _run_root(folder: Path) -> Path:
+    """The run folder that holds ``folder``: the nearest folder, ``folder`` itself first, with a stages log."""
+    for candidate in (folder, *folder.parents):
+        if (candidate / STAGES_NAME).is_file():
+            return candidate
+    return folder
+
+
+def portable_text(text: str, run: Path, package_root: Path | None = None) -> str:
+    """
+    ``text`` with this machine's paths taken out: the run folder's absolute path becomes :data:`RUN_PLACEHOLDER`
+    and the folder that holds the ``sb3_guider`` package (the repository, for a development install) is dropped, so
+    ``/home/me/sb3_guider/sb3_guider/configs/eval/maritime.yml`` reads ``sb3_guider/configs/eval/maritime.yml``.
+
+    :param text: A command, report or log.
+    :param run: The run folder.
+    :param package_root: The folder above the package (default: this installation's).
+    """
+    if package_root is None:
+        package_root = Path(__file__).resolve().parents[2]
+    for folder, replacement in ((run.resolve(), RUN_PLACEHOLDER), (run.absolute(), RUN_PLACEHOLDER)):
+        text = text.replace(str(folder), replacement)
+    return text.replace(str(package_root) + os.sep, "")
+
+
 def collect_run(
     run: str | os.PathLike[str], report: str | os.PathLike[str], models: bool = False, part_lines: int = PART_LINES
 ) -> int:
@@ -127,7 +156,9 @@ def collect_run(
 
     Kept: files ending in one of :data:`KEPT_SUFFIXES` (but ``results.json``), ``pgm.pt``, with ``models`` each
     ``final_model.zip``; each ``results.jsonl`` as gzipped parts in ``results.jsonl.parts/`` (:func:`pack_parts`).
-    Skipped: anything under :data:`SKIPPED_DIRS` or a ``*.stale-N`` folder. Files already in ``report`` are
+    Skipped: anything under :data:`SKIPPED_DIRS` or a ``*.stale-N`` folder. In the ``.md`` and ``.json`` files the
+    machine's paths are made portable (:func:`portable_text`: the run folder, whose stages log marks it, reads ``RUN``);
+    the results parts keep theirs, since their units are matched by content. Files already in ``report`` are
     overwritten; nothing there is deleted but the surplus parts of a results file. Symbolic links to folders are
     followed (a run may link training folders made elsewhere).
 
@@ -141,6 +172,7 @@ def collect_run(
     source, target = Path(run), Path(report)
     if not source.is_dir():
         raise NotADirectoryError(f"{source}: no such folder")
+    root = _run_root(source.resolve())
     written = 0
     # os.walk with followlinks: pathlib's rglob does not follow links to folders
     files = sorted(Path(root) / name for root, _, names in os.walk(source, followlinks=True) for name in names)
@@ -152,7 +184,10 @@ def collect_run(
             written += pack_parts(path, target / f"{relative}{PARTS_SUFFIX}", part_lines)
         elif _kept(relative, models):
             (target / relative).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(path, target / relative)
+            if relative.suffix in PORTABLE_SUFFIXES:
+                (target / relative).write_text(portable_text(path.read_text(), root))
+            else:
+                shutil.copyfile(path, target / relative)
             written += 1
     return written
 

@@ -283,6 +283,35 @@ def test_the_evaluations_finished_units_travel_as_parts_that_keep_their_bytes_as
     assert (elsewhere / "maritime" / "eval" / "results.jsonl").read_text() == results.read_text()
 
 
+def test_collected_commands_and_reports_carry_no_machine_paths(tmp_path):
+    from sb3_guider.experiments.reproduction import PRESET_DIR
+
+    run, committed = tmp_path / "run", tmp_path / "committed"
+    (run / "maritime" / "eval").mkdir(parents=True)
+    protocol = (Path(PRESET_DIR).parent / "eval" / "maritime.yml").resolve()
+    command = f"guider evaluate --protocol {protocol} --out {run}/maritime/eval --method-json '{{\"checkpoint\": \"{run}/m.zip\"}}'"
+    (run / "command.json").write_text(json.dumps({"commands": [command]}))
+    (run / "stages.json").write_text("{}")
+    (run / "maritime" / "eval" / "table.md").write_text(f"made by `{command}`\n")
+    (run / "maritime" / "eval" / "results.jsonl").write_text(json.dumps({"checkpoint": f"{run}/m.zip"}) + "\n")
+    (run / "maritime" / "eval" / "episodes.csv").write_text(f"path\n{run}/x\n")
+    collect_run(run / "maritime" / "eval", tmp_path / "eval_only")  # a folder inside the run: its root still reads RUN
+    collect_run(run, committed)
+    wanted = (
+        "guider evaluate --protocol sb3_guider/configs/eval/maritime.yml --out RUN/maritime/eval "
+        "--method-json '{\"checkpoint\": \"RUN/m.zip\"}'"
+    )
+    assert json.loads((committed / "command.json").read_text()) == {"commands": [wanted]}
+    assert (committed / "maritime" / "eval" / "table.md").read_text() == f"made by `{wanted}`\n"
+    assert (tmp_path / "eval_only" / "table.md").read_text() == f"made by `{wanted}`\n"
+    # the finished units keep their bytes (they are matched by content), data files are copied as they are
+    assert restore_run(committed, tmp_path / "back") > 0
+    assert (tmp_path / "back" / "maritime" / "eval" / "results.jsonl").read_bytes() == (
+        run / "maritime" / "eval" / "results.jsonl"
+    ).read_bytes()
+    assert (committed / "maritime" / "eval" / "episodes.csv").read_text() == f"path\n{run}/x\n"
+
+
 def _one_line_error(capsys, command):
     err = capsys.readouterr().err
     assert err.startswith(f"guider {command}: error:") and len(err.strip().splitlines()) == 1, err
