@@ -35,6 +35,13 @@ def add_evaluate_parser(sub: Any) -> argparse.ArgumentParser:
     ev.add_argument("--trajectories", default=None, help="CONDITION:TRIAL of the Figure-7 panel (default: most robots, 0)")
     ev.add_argument("--no-trajectories", action="store_true", help="skip the Figure-7 panel")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ev.add_argument(
+        "--paired-reference",
+        default=None,
+        metavar="LABEL",
+        help="the row whose paired differences (TSR, CR, bootstrap CI) with every other row table.md shows "
+        "(default: GUIDER when it is a row)",
+    )
     ev.set_defaults(func=evaluate_main)
     return ev
 
@@ -90,6 +97,7 @@ def _check_method_spec(spec: Any) -> None:
 def evaluate_main(args: argparse.Namespace) -> int:
     """Evaluate, write the report and print the table."""
     from sb3_guider.evaluation import evaluate, load_protocol, write_report
+    from sb3_guider.evaluation.paired import DEFAULT_REFERENCE
 
     protocol = load_protocol(args.protocol, trials=args.trials)  # every check before any episode runs
     specs = _method_specs(args)
@@ -104,11 +112,15 @@ def evaluate_main(args: argparse.Namespace) -> int:
             trajectories = (condition, int(trial))
         else:
             trajectories = (max(protocol.conditions, key=lambda c: c.robots).name, 0)
+    paired_reference = args.paired_reference or DEFAULT_REFERENCE
+    if args.paired_reference is not None and args.paired_reference not in {spec.display for spec in specs}:
+        labels = sorted({spec.display for spec in specs})
+        raise ValueError(f"--paired-reference {args.paired_reference!r} is not a row of this evaluation; its rows: {labels}")
     out = Path(args.out or Path("results") / "eval" / protocol.name)
     results = evaluate(
         specs, protocol, workers=args.workers, out=out, chunk_size=args.chunk_size, progress=not args.no_progress
     )
-    paths = write_report(results, out, trajectories=trajectories)
+    paths = write_report(results, out, trajectories=trajectories, paired_reference=paired_reference)
     from sb3_guider.evaluation import markdown_table
 
     print(markdown_table(results))

@@ -18,6 +18,7 @@ from matplotlib.figure import Figure
 
 from sb3_guider.evaluation.methods import MethodSpec
 from sb3_guider.evaluation.metrics import HIGHER_IS_BETTER, METRICS, PERCENT_METRICS, Summary
+from sb3_guider.evaluation.paired import DEFAULT_REFERENCE, markdown_paired
 from sb3_guider.evaluation.paper import FIG8_METHODS
 from sb3_guider.evaluation.protocol import Protocol
 from sb3_guider.evaluation.results import EvaluationResults
@@ -101,11 +102,13 @@ def markdown_table(results: EvaluationResults, condition: str | None = None, met
     return "\n".join(lines) + "\n"
 
 
-def markdown_report(results: EvaluationResults) -> str:
+def markdown_report(results: EvaluationResults, paired_reference: str | None = DEFAULT_REFERENCE) -> str:
     """
-    The overall table and one table per condition.
+    The overall table, the paired differences of ``paired_reference`` against every other row (when it is a row of
+    the run, :func:`~sb3_guider.evaluation.paired.markdown_paired`) and one table per condition.
 
     :param results: The run.
+    :param paired_reference: The row the paired differences are taken from, or ``None`` for none.
     """
     protocol = results.protocol
     trials = sorted({c.trials for c in protocol.conditions})
@@ -118,6 +121,8 @@ def markdown_report(results: EvaluationResults) -> str:
     if not results.complete:
         parts.append("**Incomplete run**: some units have not finished; rerun with the same arguments to resume.\n")
     parts += ["## All conditions\n", markdown_table(results)]
+    if paired_reference in results.labels and len(results.labels) > 1:
+        parts += [f"## Paired differences: {paired_reference} minus each row\n", markdown_paired(results, paired_reference)]
     for condition in protocol.conditions:
         parts += [f"## {condition.name}\n", markdown_table(results, condition.name)]
     return "\n".join(parts)
@@ -127,12 +132,15 @@ def _finite(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def write_tables(results: EvaluationResults, out: str | os.PathLike[str]) -> dict[str, Path]:
+def write_tables(
+    results: EvaluationResults, out: str | os.PathLike[str], paired_reference: str | None = DEFAULT_REFERENCE
+) -> dict[str, Path]:
     """
     Write ``episodes.csv``, ``conditions.csv``, ``results.json`` and ``table.md`` under ``out``.
 
     :param results: The run.
     :param out: Directory.
+    :param paired_reference: The row whose paired differences with the others ``table.md`` shows (if in the run).
     :return: The written paths by kind.
     """
     out = Path(out)
@@ -179,7 +187,7 @@ def write_tables(results: EvaluationResults, out: str | os.PathLike[str]) -> dic
         "episodes": [e.to_dict() for e in results.episodes],
     }
     paths["json"].write_text(json.dumps(payload, indent=1))
-    paths["markdown"].write_text(markdown_report(results))
+    paths["markdown"].write_text(markdown_report(results, paired_reference))
     return paths
 
 
@@ -312,6 +320,7 @@ def write_report(
     results: EvaluationResults,
     out: str | os.PathLike[str],
     trajectories: tuple[str, int] | None = None,
+    paired_reference: str | None = DEFAULT_REFERENCE,
 ) -> dict[str, Path]:
     """
     Everything under ``out``: tables (:func:`write_tables`), ``fig5_metrics.png`` (every method of the run, in
@@ -321,8 +330,9 @@ def write_report(
     :param results: The run.
     :param out: Directory.
     :param trajectories: ``(condition, trial)`` of the Figure-7 scenario, or ``None`` to skip it.
+    :param paired_reference: The row whose paired differences with the others ``table.md`` shows (if in the run).
     """
-    paths = write_tables(results, out)
+    paths = write_tables(results, out, paired_reference)
     if results.episodes:
         paths["fig5"] = plot_metrics_vs_robots(results, Path(out) / "fig5_metrics.png", labels=figure_order(results.labels))
         ablation = _matching(FIG8_METHODS, results.labels)

@@ -15,8 +15,8 @@ Pieces, each usable alone:
   the first trial) on the search scenarios, within a trial budget per candidate.
 - :class:`MixFitness`: the GA's fitness from the three (scores one candidate at a time, so the GA checkpoints after
   each); the tuned program is handed back in :attr:`FitnessResult.source` and replaces the candidate.
-- :func:`rescore_finalists`, :func:`paired_bootstrap`: the held-out re-score and the paired comparison with a
-  bootstrap confidence interval.
+- :func:`rescore_finalists`: the held-out re-score, each finalist paired with the reference rule
+  (:func:`~sb3_guider.evaluation.paired.paired_bootstrap`).
 
 The score of an episode is Eq. 5 on that episode (``TSR_i - 2 CR_i - 0.5 ACT_i / 60``, ``TSR_i`` 1 when every robot
 arrived, ``ACT_i`` the mean time of the robots that arrived or the step cap's duration when none did); a candidate's
@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_guider.evaluation.paired import paired_bootstrap
 from sb3_guider.evaluation.seeds import EVALUATION_SEEDS, EVOLUTION_SEEDS
 from sb3_guider.evolution.ga import FitnessResult, program_hash
 from sb3_guider.evolution.operators import _is_number_value
@@ -577,30 +578,6 @@ class MixFitness:
 
 
 # -------------------------------------------------------------------------------------------- comparisons
-
-
-def paired_bootstrap(a: Sequence[float], b: Sequence[float], n_boot: int = 10_000, seed: int = 0) -> dict[str, float]:
-    """
-    Mean of ``a - b`` over paired episodes and its 95 % percentile-bootstrap interval.
-
-    :param a: Per-episode scores of one function.
-    :param b: Of the other, on the same episodes.
-    :param n_boot: Bootstrap resamples.
-    :param seed: Seed of the resampling.
-    """
-    diff = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    if diff.ndim != 1 or len(diff) < 2:
-        raise ValueError("give two equally long vectors of at least 2 paired episodes")
-    rng = np.random.default_rng(seed)
-    means = diff[rng.integers(0, len(diff), size=(n_boot, len(diff)))].mean(axis=1)
-    low, high = np.percentile(means, [2.5, 97.5])
-    return {
-        "mean": float(diff.mean()),
-        "low": float(low),
-        "high": float(high),
-        "se": float(diff.std(ddof=1) / math.sqrt(len(diff))),
-        "n": float(len(diff)),
-    }
 
 
 def episodes_for_se(scores: Sequence[float], target_se: float) -> int:

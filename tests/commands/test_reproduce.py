@@ -289,7 +289,8 @@ def test_collected_commands_and_reports_carry_no_machine_paths(tmp_path):
     run, committed = tmp_path / "run", tmp_path / "committed"
     (run / "maritime" / "eval").mkdir(parents=True)
     protocol = (Path(PRESET_DIR).parent / "eval" / "maritime.yml").resolve()
-    command = f"guider evaluate --protocol {protocol} --out {run}/maritime/eval --method-json '{{\"checkpoint\": \"{run}/m.zip\"}}'"
+    spec = json.dumps({"checkpoint": f"{run}/m.zip"})
+    command = f"guider evaluate --protocol {protocol} --out {run}/maritime/eval --method-json '{spec}'"
     (run / "command.json").write_text(json.dumps({"commands": [command]}))
     (run / "stages.json").write_text("{}")
     (run / "maritime" / "eval" / "table.md").write_text(f"made by `{command}`\n")
@@ -299,7 +300,7 @@ def test_collected_commands_and_reports_carry_no_machine_paths(tmp_path):
     collect_run(run, committed)
     wanted = (
         "guider evaluate --protocol sb3_guider/configs/eval/maritime.yml --out RUN/maritime/eval "
-        "--method-json '{\"checkpoint\": \"RUN/m.zip\"}'"
+        '--method-json \'{"checkpoint": "RUN/m.zip"}\''
     )
     assert json.loads((committed / "command.json").read_text()) == {"commands": [wanted]}
     assert (committed / "maritime" / "eval" / "table.md").read_text() == f"made by `{wanted}`\n"
