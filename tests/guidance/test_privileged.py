@@ -58,6 +58,30 @@ def test_rounds_write_their_files_and_a_rerun_skips_them(tmp_path, checkpoint):
     assert "safety_target" not in json.loads((tmp_path / "stages.json").read_text())["train-0"]["config"]
 
 
+@pytest.mark.parametrize("target", ["risk", "doomed"])
+def test_the_safety_head_learns_the_chosen_target(tmp_path, checkpoint, monkeypatch, target):
+    import sb3_guider.guidance.pgm as pgm
+
+    learned = []
+
+    def recording_train_pgm(*args, doomed=None, **kwargs):
+        learned.append(np.asarray(doomed))
+        return real_train_pgm(*args, doomed=doomed, **kwargs)
+
+    real_train_pgm = pgm.train_pgm
+    monkeypatch.setattr(pgm, "train_pgm", recording_train_pgm)
+    scenarios = [ScenarioConfig(n_robots=6, n_obstacles=6, n_vortices=2, min_start_goal=20.0)]
+    config = PrivilegedDistillConfig(
+        rounds=1, states_per_round=150, epochs=1, pgm={"d_model": 16, "n_heads": 2}, safety_target=target
+    )
+    distill_privileged(tmp_path, checkpoint, config, scenarios, progress=False, log=lambda line: None)
+    with np.load(tmp_path / "labels_0.npz") as labels:
+        risk, doomed = labels["risk"], labels["doomed"]
+    assert not np.array_equal(risk, doomed)  # some actions collide in some continuations only: the targets differ
+    (trained_on,) = learned
+    np.testing.assert_array_equal(trained_on, risk if target == "risk" else doomed)
+
+
 def test_a_second_round_added_to_a_finished_distillation_reuses_the_first(tmp_path, checkpoint):
     scenarios = [ScenarioConfig(n_robots=3, n_obstacles=3, n_vortices=2, min_start_goal=20.0)]
     one = PrivilegedDistillConfig(rounds=1, states_per_round=120, epochs=2, pgm={"d_model": 16, "n_heads": 2})
