@@ -11,7 +11,10 @@ one world, deterministic, one torch thread), on real Maritime observations: a wo
   (``d_model=32, n_layers=1``) and of ``d_model=64, n_layers=2`` (the guider preset's safety PGM);
 - ``guider``: IQN + an evolved program through the deployment path (``load_validated``: the sandbox-checked
   ``FunctionRisk``), the constant ``0.4`` (what the guider preset's Maritime search returned);
-- ``guider_veto_<size>``: the same + the veto: GUIDER as ``make_guider(..., veto=pgm.pt)`` deploys it.
+- ``guider_veto_<size>``: the same + the veto: GUIDER as ``make_guider(..., veto=pgm.pt)`` deploys it;
+- ``guider_uncertainty`` / ``guider_uncertainty_veto_default``: IQN + a program that reads ``U(s)`` (the form of the
+  guider preset's Terrestrial winner when the search plays under the veto), without and with the default-size veto:
+  ``U(s)`` needs the risk-neutral quantiles, a second forward pass of the network per decision.
 
 Every repeat times a block of calls of each variant in turn (the order rotates), so that machine noise hits all
 alike; the medians over repeats are reported, with the ratio of each variant to ``iqn`` timed in the same run, by the
@@ -52,6 +55,16 @@ TARGET_MS_PER_ROBOT = 0.2
 #: The evolved program of the guider variants (a constant, as the guider preset's search returned).
 EVOLVED_CONSTANT = "def risk_alpha(s):\n    return 0.4\n"
 PGM_SIZES = {"default": {}, "d64_l2": {"d_model": 64, "n_layers": 2}}
+#: A program that reads U(s): the guider preset's Terrestrial winner of the search under the veto.
+UNCERTAINTY_PROGRAM = """LOW = 0.40436
+HIGH = 0.54922
+MID = 4.62519
+WIDTH = 1.07764
+
+def risk_alpha(s):
+    z = max(-30.0, min(30.0, (MID - s.uncertainty) / WIDTH))
+    return max(0.0, min(1.0, LOW + (HIGH - LOW) / (1.0 + math.exp(-z))))
+"""
 
 
 def observation_batches(n_robots: int, n_batches: int = 8, seed: int = 0) -> list[np.ndarray]:
@@ -91,6 +104,11 @@ def make_variants(seed: int = 0) -> dict[str, RiskAdaptedModel]:
         variants[f"guider_veto_{name}"] = RiskAdaptedModel(
             iqn(), load_validated(EVOLVED_CONSTANT), SafetyVeto(PGMSafetyRisk(pgm))
         )
+        if name == "default":
+            variants["guider_uncertainty"] = RiskAdaptedModel(iqn(), load_validated(UNCERTAINTY_PROGRAM))
+            variants["guider_uncertainty_veto_default"] = RiskAdaptedModel(
+                iqn(), load_validated(UNCERTAINTY_PROGRAM), SafetyVeto(PGMSafetyRisk(pgm))
+            )
     return variants
 
 
