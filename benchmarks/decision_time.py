@@ -12,7 +12,7 @@ one world, deterministic, one torch thread), on real Maritime observations: a wo
 - ``guider``: IQN + an evolved program through the deployment path (``load_validated``: the sandbox-checked
   ``FunctionRisk``), the constant ``0.4`` (what the guider preset's Maritime search returned);
 - ``guider_veto_<size>``: the same + the veto: GUIDER as ``make_guider(..., veto=pgm.pt)`` deploys it;
-- ``guider_uncertainty`` / ``guider_uncertainty_veto_default``: IQN + a program that reads ``U(s)`` (the form of the
+- ``guider_uncertainty`` / ``guider_uncertainty_veto_default``: IQN + a program that reads ``U(s)`` (the seed of the
   guider preset's Terrestrial winner when the search plays under the veto), without and with the default-size veto:
   ``U(s)`` needs the risk-neutral quantiles, a second forward pass of the network per decision.
 
@@ -48,6 +48,7 @@ from guider_envs import BatchedWorld, ScenarioConfig, resolve_world  # noqa: E40
 from sb3_guider import IQN, AdaRisk, IAPFController, MultiRobotVecEnv  # noqa: E402
 from sb3_guider.evaluation.methods import RiskAdaptedModel  # noqa: E402
 from sb3_guider.evolution import load_validated  # noqa: E402
+from sb3_guider.evolution.operators import PARAMETRIC_SEEDS  # noqa: E402
 from sb3_guider.guidance.pgm import PGMConfig, PolicyGuidanceModel  # noqa: E402
 from sb3_guider.guidance.veto import PGMSafetyRisk, SafetyVeto  # noqa: E402
 
@@ -55,16 +56,9 @@ TARGET_MS_PER_ROBOT = 0.2
 #: The evolved program of the guider variants (a constant, as the guider preset's search returned).
 EVOLVED_CONSTANT = "def risk_alpha(s):\n    return 0.4\n"
 PGM_SIZES = {"default": {}, "d64_l2": {"d_model": 64, "n_layers": 2}}
-#: A program that reads U(s): the guider preset's Terrestrial winner of the search under the veto.
-UNCERTAINTY_PROGRAM = """LOW = 0.40436
-HIGH = 0.54922
-MID = 4.62519
-WIDTH = 1.07764
-
-def risk_alpha(s):
-    z = max(-30.0, min(30.0, (MID - s.uncertainty) / WIDTH))
-    return max(0.0, min(1.0, LOW + (HIGH - LOW) / (1.0 + math.exp(-z))))
-"""
+#: A program that reads U(s): the library's seed that the guider preset's Terrestrial winner was tuned from (the
+#: cost does not depend on the constants: U(s) needs the risk-neutral quantiles whatever they are).
+UNCERTAINTY_PROGRAM = dict(PARAMETRIC_SEEDS)["art_uncertainty"]
 
 
 def observation_batches(n_robots: int, n_batches: int = 8, seed: int = 0) -> list[np.ndarray]:

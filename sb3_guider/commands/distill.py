@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_guider.experiments.distillation import DistillSettings, check_pgm_size, format_summary, pgm_size, run_distill
+from sb3_guider.guidance.privileged import SAFETY_TARGETS, PrivilegedDistillConfig
 
 __all__ = ["add_distill_parser", "distill_main", "format_summary"]
 
@@ -55,8 +56,9 @@ def add_distill_parser(subparsers: Any) -> argparse.ArgumentParser:
         "safety head's cross-entropy (simulator teacher; collisions are rare, 0.3-1 %% of the pairs)"
     )  # fmt: skip
     parser.add_argument(
-        "--safety-target", choices=["risk", "doomed"], default="risk", help="what the safety head learns (simulator "
-        "teacher): risk, the share of continuations that collide; doomed, 1 where every continuation collides"
+        "--safety-target", choices=SAFETY_TARGETS, default=PrivilegedDistillConfig.safety_target,
+        help="what the safety head learns (simulator teacher): risk, the share of continuations that collide; doomed, "
+        "1 where every continuation collides",
     )  # fmt: skip
     parser.add_argument("--llm-model", default="gpt-4o-mini", help="model of the llm teacher")
     parser.add_argument("--llm-base-url", default=None, help="OpenAI-compatible endpoint (e.g. http://localhost:11434/v1)")

@@ -113,8 +113,8 @@ def evaluate_main(args: argparse.Namespace) -> int:
         else:
             trajectories = (max(protocol.conditions, key=lambda c: c.robots).name, 0)
     paired_reference = args.paired_reference or DEFAULT_REFERENCE
-    if args.paired_reference is not None and args.paired_reference not in {spec.display for spec in specs}:
-        labels = sorted({spec.display for spec in specs})
+    labels = sorted({spec.display for spec in specs})
+    if args.paired_reference is not None and args.paired_reference not in labels:
         raise ValueError(f"--paired-reference {args.paired_reference!r} is not a row of this evaluation; its rows: {labels}")
     out = Path(args.out or Path("results") / "eval" / protocol.name)
     results = evaluate(

@@ -138,14 +138,12 @@ def portable_text(text: str, run: Path, package_root: Path | None = None) -> str
     ``/home/me/sb3_guider/sb3_guider/configs/eval/maritime.yml`` reads ``sb3_guider/configs/eval/maritime.yml``.
 
     :param text: A command, report or log.
-    :param run: The run folder.
+    :param run: The run folder (resolved).
     :param package_root: The folder above the package (default: this installation's).
     """
     if package_root is None:
         package_root = Path(__file__).resolve().parents[2]
-    for folder, replacement in ((run.resolve(), RUN_PLACEHOLDER), (run.absolute(), RUN_PLACEHOLDER)):
-        text = text.replace(str(folder), replacement)
-    return text.replace(str(package_root) + os.sep, "")
+    return text.replace(str(run), RUN_PLACEHOLDER).replace(str(package_root) + os.sep, "")
 
 
 def collect_run(
