@@ -14,7 +14,8 @@ one world, deterministic, one torch thread), on real Maritime observations: a wo
 - ``guider_veto_<size>``: the same + the veto: GUIDER as ``make_guider(..., veto=pgm.pt)`` deploys it;
 - ``guider_uncertainty`` / ``guider_uncertainty_veto_default``: IQN + a program that reads ``U(s)`` (the seed of the
   guider preset's Terrestrial winner when the search plays under the veto), without and with the default-size veto:
-  ``U(s)`` needs the risk-neutral quantiles, a second forward pass of the network per decision.
+  ``U(s)`` needs the risk-neutral quantiles, a second forward pass of the network per decision (the explicit pass,
+  its fractions embedded once per batch; the adapter decodes one view per batch for a rule that reads only ``U(s)``).
 
 Every repeat times a block of calls of each variant in turn (the order rotates), so that machine noise hits all
 alike; the medians over repeats are reported, with the ratio of each variant to ``iqn`` timed in the same run, by the

@@ -613,6 +613,21 @@ def time_to_contact(px: float, py: float, vx: float, vy: float, radius: float) -
     return max(0.0, (-b - math.sqrt(disc)) / (2.0 * a))
 
 
+def quantile_statistics(quantiles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    ``uncertainty`` and ``quantile_spread`` of :class:`RichSituation` from risk-neutral quantiles on the sorted
+    midpoint grid, for one slot or a batch at once (the same values either way).
+
+    :param quantiles: ``(..., n_tau, n_actions)``
+    :return: ``U(s)`` and the spread, each of shape ``(...)``
+    """
+    q = np.sort(np.asarray(quantiles, dtype=float), axis=-2)  # (..., n_tau, n_actions)
+    m = max(1, math.floor(0.1 * q.shape[-2] + 1e-9))
+    gaps = q[..., -m:, :].mean(axis=-2) - q[..., :m, :].mean(axis=-2)  # (..., n_actions)
+    best = np.argmax(q.mean(axis=-2), axis=-1)  # (...)
+    return gaps.max(axis=-1), np.take_along_axis(gaps, best[..., None], axis=-1)[..., 0]
+
+
 def enrich_situation(
     base: Situation,
     quantiles: np.ndarray | None = None,
@@ -631,11 +646,8 @@ def enrich_situation(
     :param quantile_spread: Given directly (tests).
     """
     if quantiles is not None:
-        q = np.sort(np.asarray(quantiles, dtype=float), axis=0)
-        m = max(1, math.floor(0.1 * q.shape[0] + 1e-9))
-        gaps = q[-m:].mean(axis=0) - q[:m].mean(axis=0)  # (n_actions,)
-        uncertainty = float(gaps.max())
-        quantile_spread = float(gaps[int(np.argmax(q.mean(axis=0)))])
+        uncertainties, spreads = quantile_statistics(quantiles)
+        uncertainty, quantile_spread = float(uncertainties), float(spreads)
     u = max(0.0, base.vx) if water_speed is None else float(water_speed)
     cx, cy = base.vx - u, base.vy
     r = base.robot_radius

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,15 @@ import torch as th
 from guider_envs import MARITIME_PHYSICS, PhysicsConfig, Situation, decode_situations
 from guider_envs.observation import ObservationLayout
 from sb3_guider.common.risk_adapters import MIN_ALPHA, AdaRisk
-from sb3_guider.evolution.restricted import QUANTILE_FIELDS, RICH_FIELDS, compile_program, enrich_situation, program_fields
+from sb3_guider.evolution.restricted import (
+    QUANTILE_FIELDS,
+    RICH_FIELDS,
+    RichSituation,
+    compile_program,
+    enrich_situation,
+    program_fields,
+    quantile_statistics,
+)
 from sb3_guider.evolution.validation import SandboxLimits, _read_source, validate_program
 
 #: Name of the rule a :class:`FunctionRisk` falls back to when its function fails at deployment.
@@ -98,6 +107,9 @@ class FunctionRisk:
     :param reads_situation: ``False`` for a function that reads no field of its situation (a validated program
         without view attributes, such as an evolved constant): its value cannot depend on the situation, so a
         batch decodes one and passes it to every slot's call.
+    :param fields: The view attributes the function reads (a validated program's, :func:`program_fields`), or
+        ``None`` (unknown: any). A function that reads only ``uncertainty`` and ``quantile_spread`` cannot depend
+        on the rest of its view, so a batch decodes and enriches one view and sets only those two per slot.
     """
 
     def __init__(
@@ -109,6 +121,7 @@ class FunctionRisk:
         needs_quantiles: bool = False,
         rich: bool = False,
         reads_situation: bool = True,
+        fields: frozenset[str] | None = None,
     ) -> None:
         if not callable(fn):
             raise TypeError(f"fn must be callable, got {type(fn).__name__}")
@@ -123,6 +136,9 @@ class FunctionRisk:
         self.needs_quantiles = bool(needs_quantiles)
         self.rich = bool(rich or needs_quantiles)
         self.reads_situation = bool(reads_situation or self.rich)
+        self.fields = None if fields is None else frozenset(fields)
+        # (the rest of the view would be decoded and enriched per slot for nothing: ~45 % of the adapter's time)
+        self._quantiles_only = self.needs_quantiles and self.fields is not None and self.fields <= QUANTILE_FIELDS
         self.failures: dict[str, int] = {}
         self.disabled = False
         self._fallback = AdaRisk(min_alpha=self.min_alpha, physics=physics)
@@ -168,7 +184,7 @@ class FunctionRisk:
         quantile_fn: Callable[[np.ndarray], np.ndarray],
     ) -> None:
         """Integrate the commanded accelerations into the water-speed estimate (rich views; the world's law)."""
-        if not self.rich:
+        if not self.rich or self._quantiles_only:  # (a function that reads only U(s) never sees the estimate)
             return
         actions = np.asarray(actions).reshape(-1)
         self._size(len(actions))
@@ -266,11 +282,25 @@ class FunctionRisk:
             self._fresh[:] = False
         active = np.flatnonzero(np.any(obs != 0, axis=1))
         timer = _DeploymentTimer.available()  # one thread for the whole batch
-        situations = decode_situations(obs[active if self.reads_situation else active[:1]], self.physics)
-        if not self.reads_situation:
+        one_view = not self.reads_situation or self._quantiles_only
+        situations = decode_situations(obs[active[:1] if one_view else active], self.physics)
+        if one_view:
             situations = situations * len(active)  # (decoding is most of a constant program's cost)
+        uncertainties, spreads = (None, None) if q is None else quantile_statistics(q)  # (n_slots,) each
+        template: RichSituation | None = None
         for slot, base in zip(active, situations, strict=True):
-            situation = enrich_situation(base, None if q is None else q[slot], float(self._water[slot])) if self.rich else base
+            situation: Situation = base
+            if self._quantiles_only and uncertainties is not None and spreads is not None:
+                if template is None:
+                    template = enrich_situation(base, water_speed=float(self._water[slot]))
+                situation = replace(template, uncertainty=float(uncertainties[slot]), quantile_spread=float(spreads[slot]))
+            elif self.rich:
+                situation = enrich_situation(
+                    base,
+                    water_speed=float(self._water[slot]),
+                    uncertainty=None if uncertainties is None else float(uncertainties[slot]),
+                    quantile_spread=None if spreads is None else float(spreads[slot]),
+                )
             value = self.safe_call(situation, timer)
             if value is None:
                 value = float(self._fallback.alpha(obs[slot : slot + 1])[0])
@@ -313,4 +343,5 @@ def deploy_unchecked(source: str, filename: str = "<risk_alpha>", **kwargs: Any)
     kwargs.setdefault("rich", bool(used & RICH_FIELDS))
     kwargs.setdefault("needs_quantiles", bool(used & QUANTILE_FIELDS))
     kwargs.setdefault("reads_situation", bool(used))
+    kwargs.setdefault("fields", used)
     return FunctionRisk(compile_program(source, filename=filename), **kwargs)

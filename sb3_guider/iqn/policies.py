@@ -422,8 +422,12 @@ class IQNPolicy(BasePolicy):
         else:
             obs_tensor, _ = self.obs_to_tensor(observation)  # type: ignore[arg-type]
         with th.no_grad():
-            taus = midpoint_fractions(_batch_size(obs_tensor), self.n_tau_act, self.device)
-            return self.quantile_net(obs_tensor, taus)
+            passes = self._explicit_forward()
+            if passes is None:
+                return self.quantile_net(obs_tensor, midpoint_fractions(_batch_size(obs_tensor), self.n_tau_act, self.device))
+            # The module's values bit for bit, with less dispatch and the fractions embedded once for the whole batch
+            # (a risk rule that reads U(s) pays this pass at every decision)
+            return passes.quantiles(obs_tensor, midpoint_fractions(1, self.n_tau_act, self.device))
 
     def quantiles_at(self, observation: np.ndarray | dict[str, np.ndarray], taus: np.ndarray | th.Tensor) -> np.ndarray:
         """

@@ -145,6 +145,24 @@ def test_function_risk_rich_situations_track_the_water_speed_and_read_quantiles(
     assert seen[-1].current_x == pytest.approx(1.5 - seen[-1].water_speed)
 
 
+def test_a_program_that_reads_only_the_quantile_fields_gets_each_slots_own_values():
+    """The one-view batch path (a U(s) rule) gives every slot the levels the full per-slot views give."""
+    from sb3_guider.evolution.risk import deploy_unchecked
+
+    source = "def risk_alpha(s):\n    return max(0.0, min(1.0, 1.0 - s.uncertainty / 100.0 + s.quantile_spread / 1000.0))\n"
+    fast = deploy_unchecked(source)
+    full = deploy_unchecked(source, fields=None)
+    assert fast.fields == {"uncertainty", "quantile_spread"} and fast.needs_quantiles
+    obs = np.stack([obs_with(robots=[(10, 0, -1, 0)]), np.zeros(39, np.float32), obs_with(obstacles=[(5, 0, 1)]), obs_with()])
+    grid = np.linspace(-1.0, 1.0, 32)[:, None]  # (n_tau, 1)
+    quantiles = np.stack([np.tile(grid * width, (1, 9)) for width in (10.0, 99.0, 25.0, 60.0)])  # (4, n_tau, n_actions)
+    quantiles[3, :, 2] *= 1.5  # the widest action of slot 3 is not its best
+    alphas = fast.alpha(obs, quantiles)
+    np.testing.assert_array_equal(alphas, full.alpha(obs, quantiles))
+    assert alphas[1] == 1.0  # the inactive slot
+    assert len(set(alphas[[0, 2, 3]].tolist())) == 3  # its own U(s) per slot, not the first slot's
+
+
 def test_function_risk_validates_untrusted_files(tmp_path):
     path = tmp_path / "policy.py"
     path.write_text("def risk_alpha(s):\n    return min(1.0, s.goal_distance / math.e / 10)\n")

@@ -24,6 +24,7 @@ from sb3_guider.iqn.fast.explicit_backward import (
     explicit_backward_for,
 )
 from sb3_guider.iqn.fast.learner_process import _FlatParameters
+from sb3_guider.iqn.networks import midpoint_fractions
 from sb3_guider.iqn.policies import LayerWatch
 from sb3_guider.iqn.utils import quantile_huber_loss
 from tests.iqn.test_iqn import multi_robot_venv
@@ -112,6 +113,16 @@ def test_quantiles_equal_the_network_forward():
         th.testing.assert_close(passes.quantiles(data.observations, shared), model.quantile_net(data.observations, shared))
     with pytest.raises(ValueError, match="taus must have shape"):
         passes.quantiles(data.observations, th.rand(3, 5))
+
+
+def test_risk_neutral_quantiles_are_the_network_forwards_bit_for_bit():
+    """The policy's U(s) pass goes through the explicit forward; a risk rule's levels must not move by rounding."""
+    model = _fill(_multi_robot_model())
+    observations = model.replay_buffer.sample(8).observations
+    assert model.policy._explicit_forward() is not None
+    with th.no_grad():
+        expected = model.quantile_net(observations, midpoint_fractions(8, model.policy.n_tau_act, model.device))
+    assert th.equal(model.policy.risk_neutral_quantiles(observations), expected)
 
 
 @pytest.mark.parametrize("target_mode", ["per_tau_max", "greedy"])

@@ -195,7 +195,7 @@ def _forward(
 
 
 def _quantiles(shape: _Shape, weights: Weights, features: th.Tensor, taus: th.Tensor, cos_frequencies: th.Tensor) -> th.Tensor:
-    batch_size, n_tau = taus.shape
+    batch_size, n_tau = features.shape[0], taus.shape[1]  # taus: (batch_size, n_tau) or (1, n_tau)
     forward = _forward(shape, weights, features, taus, cos_frequencies, keep_activations=False)
     return forward.quantiles.view(batch_size, n_tau, -1)
 
@@ -509,13 +509,13 @@ class ExplicitBackward:
         ``net(obs, taus)`` without autograd.
 
         :param obs: Observations, batch of ``batch_size``
-        :param taus: Fractions, shape ``(batch_size, n_tau)`` or ``(1, n_tau)``
+        :param taus: Fractions, shape ``(batch_size, n_tau)``, or ``(1, n_tau)`` for every sample (embedded once)
         :return: The quantiles, shape ``(batch_size, n_tau, n_actions)``
         """
         batch_size = _batch_size(obs)
         if taus.ndim != 2 or taus.shape[0] not in (1, batch_size):
             raise ValueError(f"taus must have shape ({batch_size}, n_tau) or (1, n_tau), got {tuple(taus.shape)}")
-        return self._run("quantiles", self._features(obs), taus.expand(batch_size, -1).contiguous())
+        return self._run("quantiles", self._features(obs), taus)
 
     @th.no_grad()
     def mean_quantiles(self, obs: PyTorchObs, taus: th.Tensor) -> th.Tensor:
