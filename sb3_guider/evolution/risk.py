@@ -137,7 +137,7 @@ class FunctionRisk:
         self.rich = bool(rich or needs_quantiles)
         self.reads_situation = bool(reads_situation or self.rich)
         self.fields = None if fields is None else frozenset(fields)
-        # (the rest of the view would be decoded and enriched per slot for nothing: ~45 % of the adapter's time)
+        # (the rest of the view would be decoded and enriched per slot for nothing: most of the adapter's time)
         self._quantiles_only = self.needs_quantiles and self.fields is not None and self.fields <= QUANTILE_FIELDS
         self.failures: dict[str, int] = {}
         self.disabled = False
