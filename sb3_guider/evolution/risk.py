@@ -24,7 +24,6 @@ from sb3_guider.common.risk_adapters import MIN_ALPHA, AdaRisk
 from sb3_guider.evolution.restricted import (
     QUANTILE_FIELDS,
     RICH_FIELDS,
-    RichSituation,
     compile_program,
     enrich_situation,
     program_fields,
@@ -286,20 +285,19 @@ class FunctionRisk:
         situations = decode_situations(obs[active[:1] if one_view else active], self.physics)
         if one_view:
             situations = situations * len(active)  # (decoding is most of a constant program's cost)
-        uncertainties, spreads = (None, None) if q is None else quantile_statistics(q)  # (n_slots,) each
-        template: RichSituation | None = None
+        stats = None if q is None else quantile_statistics(q)  # U(s) and the spread, (n_slots,) each
+        # A rule that reads only those two: one enriched view, the two fields set per slot
+        template = enrich_situation(situations[0]) if self._quantiles_only and stats is not None and len(active) else None
         for slot, base in zip(active, situations, strict=True):
             situation: Situation = base
-            if self._quantiles_only and uncertainties is not None and spreads is not None:
-                if template is None:
-                    template = enrich_situation(base, water_speed=float(self._water[slot]))
-                situation = replace(template, uncertainty=float(uncertainties[slot]), quantile_spread=float(spreads[slot]))
+            if template is not None and stats is not None:
+                situation = replace(template, uncertainty=float(stats[0][slot]), quantile_spread=float(stats[1][slot]))
             elif self.rich:
                 situation = enrich_situation(
                     base,
                     water_speed=float(self._water[slot]),
-                    uncertainty=None if uncertainties is None else float(uncertainties[slot]),
-                    quantile_spread=None if spreads is None else float(spreads[slot]),
+                    uncertainty=None if stats is None else float(stats[0][slot]),
+                    quantile_spread=None if stats is None else float(stats[1][slot]),
                 )
             value = self.safe_call(situation, timer)
             if value is None:
