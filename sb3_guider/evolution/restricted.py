@@ -802,61 +802,94 @@ def _set_limits(memory_mb: float, cpu_seconds: float) -> None:
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
 
 
-def run_tests(source: str, n_situations: int, seed: int, timing_calls: int, max_call_us: float) -> dict[str, Any]:
-    """
-    The unit tests of layer 3 (run inside the child): compile, call on every test situation, time the calls.
+class _OverBudget(Exception):
+    """Raised by the line counter to stop a call once it has run over its budget."""
 
-    :return: ``{"ok": bool, "rule": str | None, "message": str, "median_us": float | None}``.
+
+def count_lines(function: Callable[[Any], Any], situation: Any, budget: int | None = None) -> int:
     """
+    Python line events one call executes, counted with :func:`sys.settrace` in every frame it enters (the program's
+    own and the guards it calls): a cost that is the same on every machine and under any load, unlike a timer.
+
+    :param function: The compiled program.
+    :param situation: Its argument.
+    :param budget: Stop the call after this many lines (the result is then ``budget + 1``); ``None``: run it out.
+    """
+    count = 0
+
+    def local(frame: Any, event: str, arg: Any) -> Any:
+        nonlocal count
+        if event == "line":
+            count += 1
+            if budget is not None and count > budget:
+                raise _OverBudget  # CPython also unsets the tracer here: the rest of the call is not counted
+        return local
+
+    sys.settrace(lambda frame, event, arg: local)
+    try:
+        function(situation)
+    except _OverBudget:
+        pass
+    finally:
+        sys.settrace(None)
+    return count
+
+
+def run_tests(
+    source: str, n_situations: int, seed: int, timing_calls: int, max_call_lines: int, max_call_us: float
+) -> dict[str, Any]:
+    """
+    The unit tests of layer 3 (run inside the child): compile, call on every test situation, measure the cost.
+
+    :return: ``{"ok": bool, "rule": str | None, "message": str, "lines": int | None, "median_us": float | None}``.
+    """
+
+    def failure(rule: str, message: str, lines: int | None = None, median_us: float | None = None) -> dict[str, Any]:
+        return {"ok": False, "rule": rule, "message": message[:500], "lines": lines, "median_us": median_us}
+
     try:
         function = compile_program(source)
     except ProgramRejected as error:
-        return {"ok": False, "rule": error.rule, "message": error.message, "median_us": None}
+        return failure(error.rule, error.message)
     situations = random_situations(n_situations, seed)
     for index, situation in enumerate(situations):
         try:
             value = function(situation)
         except MemoryError:
-            return {"ok": False, "rule": "memory", "message": f"MemoryError on test situation {index}", "median_us": None}
+            return failure("memory", f"MemoryError on test situation {index}")
         except RecursionError:
-            return {"ok": False, "rule": "recursion", "message": f"RecursionError on situation {index}", "median_us": None}
+            return failure("recursion", f"RecursionError on situation {index}")
         except Exception as error:  # any failure of the program is a verdict, not a crash of the validator
-            message = f"{type(error).__name__}: {error} on test situation {index}"
-            return {"ok": False, "rule": "runtime-error", "message": message[:500], "median_us": None}
+            return failure("runtime-error", f"{type(error).__name__}: {error} on test situation {index}")
         if type(value) not in (int, float):  # bool, numpy scalars, strings, None: the contract is a float
-            return {
-                "ok": False,
-                "rule": "output-type",
-                "message": f"returned {type(value).__name__} on test situation {index}",
-                "median_us": None,
-            }
+            return failure("output-type", f"returned {type(value).__name__} on test situation {index}")
         if not math.isfinite(value):
-            return {"ok": False, "rule": "non-finite", "message": f"returned {value} on situation {index}", "median_us": None}
+            return failure("non-finite", f"returned {value} on situation {index}")
         if not 0.0 <= value <= 1.0:
-            return {
-                "ok": False,
-                "rule": "out-of-range",
-                "message": f"returned {value} on situation {index}",
-                "median_us": None,
-            }
-    # Timed on the most crowded scenes: a loop over the perceived objects costs most there (a fourfold loop over
-    # objects runs at ~30 µs on an average scene but at ~300 µs on a full one).
-    timed = crowded_situations(seed)
-    samples = []
-    for call in range(timing_calls):
-        situation = timed[call % len(timed)]
-        start = time.perf_counter()
-        try:
+            return failure("out-of-range", f"returned {value} on situation {index}")
+    # The cost is measured on the most crowded scenes: a loop over the perceived objects costs most there. The verdict
+    # is decided by the line count, which no load can flip (a search's verdicts must be reproducible; a median time
+    # under a 100 µs limit did flip on a busy CI core); the timer only backs it up against work done inside C calls,
+    # which executes no Python line, and so has a wide limit.
+    crowded = crowded_situations(seed)
+    try:
+        lines = max(count_lines(function, situation, max_call_lines) for situation in crowded)
+        if lines > max_call_lines:
+            message = f"a call executes over {max_call_lines} Python lines on the most crowded scenes (its budget)"
+            return failure("too-slow", message, lines)
+        samples = []
+        for call in range(timing_calls):
+            situation = crowded[call % len(crowded)]
+            start = time.perf_counter()
             function(situation)
-        except Exception as error:
-            message = f"{type(error).__name__}: {error} on a crowded timing situation"
-            return {"ok": False, "rule": "runtime-error", "message": message[:500], "median_us": None}
-        samples.append(time.perf_counter() - start)
+            samples.append(time.perf_counter() - start)
+    except Exception as error:
+        return failure("runtime-error", f"{type(error).__name__}: {error} on a crowded situation")
     median_us = float(np.median(samples)) * 1e6 if samples else 0.0
     if median_us > max_call_us:
         message = f"median call {median_us:.1f} µs on the most crowded scenes exceeds {max_call_us:.1f} µs"
-        return {"ok": False, "rule": "too-slow", "message": message, "median_us": median_us}
-    return {"ok": True, "rule": None, "message": "passed", "median_us": median_us}
+        return failure("too-slow", message, lines, median_us)
+    return {"ok": True, "rule": None, "message": "passed", "lines": lines, "median_us": median_us}
 
 
 def _child_main() -> None:
@@ -864,10 +897,15 @@ def _child_main() -> None:
     _set_limits(request["memory_mb"], request["cpu_seconds"])
     try:
         verdict = run_tests(
-            request["source"], request["n_situations"], request["seed"], request["timing_calls"], request["max_call_us"]
+            request["source"],
+            request["n_situations"],
+            request["seed"],
+            request["timing_calls"],
+            request["max_call_lines"],
+            request["max_call_us"],
         )
     except MemoryError:
-        verdict = {"ok": False, "rule": "memory", "message": "MemoryError", "median_us": None}
+        verdict = {"ok": False, "rule": "memory", "message": "MemoryError", "lines": None, "median_us": None}
     sys.stdout.write("\n" + json.dumps(verdict) + "\n")
     sys.stdout.flush()
 

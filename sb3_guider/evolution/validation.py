@@ -6,7 +6,9 @@ Three layers, cheapest first (see :mod:`sb3_guider.evolution.restricted` for wha
 2. RestrictedPython's compiler (its own refusals, plus run-time guards on attribute reads, subscripts and iteration);
 3. unit tests on random situations in a fresh child interpreter (``python -I``) with ``RLIMIT_CPU``, ``RLIMIT_AS``,
    ``RLIMIT_FSIZE = 0`` and a wall-time limit enforced by a kill from this process: outputs must be finite numbers in
-   [0, 1] and the median call must stay under ``max_call_us`` microseconds.
+   [0, 1]; a call on the most crowded scenes may execute at most ``max_call_lines`` Python lines (counted, so the
+   verdict is the same on every machine and under any load) and its median time must stay under ``max_call_us``
+   microseconds (a wide backstop for work inside C calls, which the count does not see).
 
 The child is a plain ``subprocess`` running ``restricted.py`` as a script rather than a ``multiprocessing`` "spawn"
 worker: a spawned worker re-imports the ``sb3_guider`` package (torch, several seconds) and the parent's main module,
@@ -49,7 +51,8 @@ class SandboxLimits:
     :param memory_mb: Address space the child may add after its imports (``RLIMIT_AS``).
     :param n_situations: Random test situations (5 edge cases come on top).
     :param seed: Seed of the test situations (the same for every program, so verdicts are reproducible).
-    :param timing_calls: Calls timed for the per-call check.
+    :param timing_calls: Calls timed for the per-call time backstop.
+    :param max_call_lines: Most Python lines one call may execute on the most crowded scenes.
     :param max_call_us: Largest allowed median time of one call, in microseconds.
     """
 
@@ -59,9 +62,12 @@ class SandboxLimits:
     n_situations: int = 200
     seed: int = 0
     timing_calls: int = 200
-    # The seed library runs at 1.5-19 us per call and a 10k-iteration loop at several hundred: 100 us keeps both
-    # clear by a margin that survives a loaded machine (a verdict that flips with load would also break GA determinism).
-    max_call_us: float = 100.0
+    # The seed library executes 20-624 lines per call on the most crowded scenes (forward_prediction the most, ~70 µs
+    # on a quiet core) and a fourfold loop over the objects ~74 000: 2000 lines leaves the seeds a threefold margin.
+    max_call_lines: int = 2000
+    # ~0.1-0.2 µs per line: a call within the line budget takes ~0.4 ms at most, so 2 ms only stops C-level work
+    # (e.g. a list doubled to a million elements in 20 lines) and leaves a fivefold margin for a busy machine.
+    max_call_us: float = 2000.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +82,7 @@ class ValidationResult:
     :param layer: The layer that decided: ``static``, ``restricted`` or ``sandbox``.
     :param message: Human-readable detail (line number, offending value).
     :param median_us: Median call time measured in the child (passed programs and ``too-slow``).
+    :param lines: Most Python lines a call executed on the crowded scenes (passed programs and ``too-slow``).
     """
 
     ok: bool
@@ -83,6 +90,7 @@ class ValidationResult:
     layer: str
     message: str
     median_us: float | None = None
+    lines: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON form (checkpoints)."""
@@ -128,6 +136,7 @@ def _run_child(source: str, limits: SandboxLimits) -> ValidationResult:
         "n_situations": limits.n_situations,
         "seed": limits.seed,
         "timing_calls": limits.timing_calls,
+        "max_call_lines": limits.max_call_lines,
         "max_call_us": limits.max_call_us,
     }
     # One thread per library in the child: the tests are scalar, and many children run side by side.
@@ -155,7 +164,7 @@ def _run_child(source: str, limits: SandboxLimits) -> ValidationResult:
         try:
             verdict = json.loads(lines[-1])
             return ValidationResult(
-                bool(verdict["ok"]), verdict["rule"], SANDBOX, str(verdict["message"]), verdict["median_us"]
+                bool(verdict["ok"]), verdict["rule"], SANDBOX, str(verdict["message"]), verdict["median_us"], verdict["lines"]
             )
         except (json.JSONDecodeError, KeyError, TypeError):
             pass

@@ -1,6 +1,7 @@
 """The validation gate: the hostile corpus is rejected by the named layer and rule, allowed programs pass."""
 
 import ast
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -15,6 +16,8 @@ from sb3_guider.evolution.restricted import (
     MAX_DEPTH,
     WORLD_RANGES,
     _guarded_getattr,
+    compile_program,
+    count_lines,
     crowded_situations,
     random_situations,
     syntax_depth,
@@ -133,13 +136,13 @@ HOSTILE = {
             "        for c in objs:\n            for d in objs:\n                t += 0.0\nreturn 0.5"
         ),
         "sandbox",
-        {"too-slow", "cpu-time"},  # as "too-slow" below: the battery's CPU limit may come first on a busy core
+        {"too-slow", "cpu-time"},  # as "too-slow" below: the CPU limit may come first on the random situations
     ),
     "too-slow": (
         program("t = 0.0\nfor a in range(200):\n    for b in range(50):\n        t += 0.0\nreturn 0.5"),
         "sandbox",
-        # ~0.5 ms a call: over the per-call limit, and on a slow or busy core the whole battery can reach the CPU
-        # limit first; either way the verdict is a rejection for slowness
+        # ~70 000 lines (~12 ms) a call: over the line budget, and on a slow or busy core the calls on the random
+        # situations can reach the CPU limit first; either way the verdict is a rejection for slowness
         {"too-slow", "cpu-time"},
     ),
 }
@@ -222,7 +225,24 @@ ALLOWED = {
 def test_allowed_program_passes(name):
     verdict = validate_program(ALLOWED[name], FAST)
     assert verdict.ok, verdict
-    assert verdict.median_us is not None and verdict.median_us < FAST.max_call_us
+    assert verdict.lines is not None and 0 < verdict.lines <= FAST.max_call_lines
+
+
+def test_the_cost_verdict_is_a_line_count_that_no_load_changes():
+    # The count grows by the same step with every iteration, and the verdict follows the budget, not a timer.
+    loops = {n: compile_program(program(f"t = 0.0\nfor i in range({n}):\n    t += 0.0\nreturn 0.5")) for n in (10, 20, 30)}
+    situation = crowded_situations(0)[0]
+    counts = {n: count_lines(function, situation) for n, function in loops.items()}
+    assert counts[20] - counts[10] == counts[30] - counts[20] > 10
+    assert count_lines(loops[30], situation, budget=25) == 26  # stopped just past the budget
+    seeds = dict(load_seed_library())
+    light, heavy = seeds["ada_distance"], seeds["time_to_collision"]
+    tight = dataclasses.replace(FAST, max_call_lines=100)
+    verdicts = [validate_program(source, tight) for source in (light, heavy, heavy)]
+    assert verdicts[0].ok and verdicts[0].lines <= 100
+    for verdict in verdicts[1:]:
+        assert (verdict.ok, verdict.rule, verdict.lines) == (False, "too-slow", 101)
+        assert "over 100 Python lines" in verdict.message
 
 
 def test_seed_library_passes():
