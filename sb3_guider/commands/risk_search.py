@@ -40,6 +40,8 @@ def add_risk_search_parser(subparsers: argparse._SubParsersAction) -> argparse.A
     veto_help = "a pgm.pt with a safety head: every episode is played under its collision veto (GUIDER's deployed form)"
     search.add_argument("--veto", default=None, help=veto_help)
     search.add_argument("--veto-threshold", type=float, default=0.5, help="collision probability the veto acts above")
+    penalty_help = "weight of the collision probability under the threshold, in units of each state's value range"
+    search.add_argument("--veto-penalty", type=float, default=0.0, help=penalty_help)
     proof = commands.add_parser(
         "prove", formatter_class=shown, help="the evolved program against Ada, the best constant and ART on test scenarios"
     )
@@ -55,6 +57,7 @@ def add_risk_search_parser(subparsers: argparse._SubParsersAction) -> argparse.A
     proof.add_argument("--name", default="proof.json", help="file name of the result in --out")
     proof.add_argument("--veto", default=None, help=veto_help + " (default: the search's, with --search)")
     proof.add_argument("--veto-threshold", type=float, default=None, help="default: the search's, else 0.5")
+    proof.add_argument("--veto-penalty", type=float, default=None, help=penalty_help + " (default: the search's, else 0)")
     parser.set_defaults(func=risk_search_main)
     return parser
 
@@ -67,19 +70,20 @@ def risk_search_main(args: argparse.Namespace) -> int:
         run_search(
             args.env, args.checkpoints, args.out, args.population, args.generations, args.seed, args.tuning_trials,
             args.sampler, args.target_se, args.min_trials, args.max_trials, args.heldout_trials, args.finalists,
-            max_steps=args.max_steps, veto=args.veto, veto_threshold=args.veto_threshold,
+            max_steps=args.max_steps, veto=args.veto, veto_threshold=args.veto_threshold, veto_penalty=args.veto_penalty,
         )  # fmt: skip
     else:
         from pathlib import Path
 
         program = Path(args.program).read_text() if args.program else None
-        constant, veto, threshold = args.constant, args.veto, args.veto_threshold
+        constant, veto, threshold, penalty = args.constant, args.veto, args.veto_threshold, args.veto_penalty
         if args.search is not None:
             search = json.loads((Path(args.search) / "search.json").read_text())
             finals = search["finalists"]
             searched_veto = search.get("veto") or {}
             veto = veto or searched_veto.get("pgm")
             threshold = threshold if threshold is not None else searched_veto.get("threshold")
+            penalty = penalty if penalty is not None else searched_veto.get("penalty")
             by_name = {f["name"]: f for f in finals["finalists"]}
             program = program or by_name[finals["winner"]]["source"]
             if constant is None and "best-constant" in by_name:
@@ -88,7 +92,7 @@ def risk_search_main(args: argparse.Namespace) -> int:
             raise ValueError("give --program and --constant, or --search with a finished search")
         result = prove(
             args.env, program, float(constant), args.checkpoints, args.trials, args.out, args.offset, not args.no_art,
-            args.name, veto, 0.5 if threshold is None else float(threshold),
+            args.name, veto, 0.5 if threshold is None else float(threshold), float(penalty or 0.0),
         )  # fmt: skip
         print(dumps({"table": result["table"], "evolved_minus": result["evolved_minus"]}))
     return 0

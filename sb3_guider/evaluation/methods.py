@@ -234,13 +234,14 @@ def _load_iqn(checkpoint: str, device: str = "cpu") -> IQN:
     return load_model(IQN, checkpoint, device=device)  # a PGM-guided checkpoint too, of this version or an older one
 
 
-def make_veto(veto: str | None, threshold: float = 0.5) -> Any:
+def make_veto(veto: str | None, threshold: float = 0.5, penalty: float = 0.0) -> Any:
     """
     The collision veto a method spec names, or ``None``.
 
     :param veto: ``None``; ``"simulator"`` (the privileged simulator teacher's flags: the ceiling, not deployable);
         or the path of a ``pgm.pt`` with a safety head (deployable).
     :param threshold: Collision probability above which an action is vetoed.
+    :param penalty: Weight of the collision probability under the threshold (:class:`SafetyVeto`'s ``penalty``).
     """
     if veto is None:
         return None
@@ -248,25 +249,37 @@ def make_veto(veto: str | None, threshold: float = 0.5) -> Any:
     from sb3_guider.guidance.veto import PGMSafetyRisk, SafetyVeto
 
     if veto == "simulator":
-        return SafetyVeto(SimulatorRisk(), threshold)
+        return SafetyVeto(SimulatorRisk(), threshold, penalty)
     if not os.path.isfile(veto):
         raise ValueError(f"veto must be 'simulator' or the path of a pgm.pt with a safety head; {veto!r} is neither")
-    return SafetyVeto(PGMSafetyRisk(veto), threshold)
+    return SafetyVeto(PGMSafetyRisk(veto), threshold, penalty)
 
 
 def make_iqn(
-    checkpoint: str, alpha: float = 1.0, device: str = "cpu", veto: str | None = None, veto_threshold: float = 0.5
+    checkpoint: str,
+    alpha: float = 1.0,
+    device: str = "cpu",
+    veto: str | None = None,
+    veto_threshold: float = 0.5,
+    veto_penalty: float = 0.0,
 ) -> RiskAdaptedModel:
     """Factory of IQN acting on CVaR at a constant ``alpha`` (1 = risk-neutral, the paper's IQN baseline), optionally
     with a collision veto (:func:`make_veto`)."""
-    return RiskAdaptedModel(_load_iqn(checkpoint, device), ConstantRisk(alpha), make_veto(veto, veto_threshold))
+    return RiskAdaptedModel(_load_iqn(checkpoint, device), ConstantRisk(alpha), make_veto(veto, veto_threshold, veto_penalty))
 
 
 def make_ada_iqn(
-    checkpoint: str, threshold: float = 10.0, device: str = "cpu", veto: str | None = None, veto_threshold: float = 0.5
+    checkpoint: str,
+    threshold: float = 10.0,
+    device: str = "cpu",
+    veto: str | None = None,
+    veto_threshold: float = 0.5,
+    veto_penalty: float = 0.0,
 ) -> RiskAdaptedModel:
     """Factory of Ada-IQN: the IQN checkpoint with the distance-scheduled CVaR level of Lin et al. (optional veto)."""
-    return RiskAdaptedModel(_load_iqn(checkpoint, device), AdaRisk(threshold=threshold), make_veto(veto, veto_threshold))
+    return RiskAdaptedModel(
+        _load_iqn(checkpoint, device), AdaRisk(threshold=threshold), make_veto(veto, veto_threshold, veto_penalty)
+    )
 
 
 def make_art_iqn(
@@ -276,12 +289,13 @@ def make_art_iqn(
     device: str = "cpu",
     veto: str | None = None,
     veto_threshold: float = 0.5,
+    veto_penalty: float = 0.0,
 ) -> RiskAdaptedModel:
     """Factory of ART-IQN: the IQN checkpoint with the EWAF risk forecaster (faithful variant by default)."""
     return RiskAdaptedModel(
         _load_iqn(checkpoint, device),
         ARTRisk(normalize_feedback=normalize_feedback, warmup_steps=warmup_steps),
-        make_veto(veto, veto_threshold),
+        make_veto(veto, veto_threshold, veto_penalty),
     )
 
 
@@ -291,7 +305,12 @@ def make_ieqn(checkpoint: str, alpha: float = 1.0, device: str = "cpu") -> RiskA
 
 
 def make_guider(
-    checkpoint: str, program: str, device: str = "cpu", veto: str | None = None, veto_threshold: float = 0.5
+    checkpoint: str,
+    program: str,
+    device: str = "cpu",
+    veto: str | None = None,
+    veto_threshold: float = 0.5,
+    veto_penalty: float = 0.0,
 ) -> RiskAdaptedModel:
     """
     Factory of GUIDER: a PGM-guided IQN checkpoint acting with an evolved risk function.
@@ -301,8 +320,11 @@ def make_guider(
     :param device: Torch device.
     :param veto: The PGM (``pgm.pt`` with a safety head) whose collision veto acts at deployment, or ``None``.
     :param veto_threshold: Collision probability above which an action is vetoed.
+    :param veto_penalty: Weight of the collision probability under the threshold (:func:`make_veto`).
     """
-    return RiskAdaptedModel(_load_iqn(checkpoint, device), load_validated(Path(program)), make_veto(veto, veto_threshold))
+    return RiskAdaptedModel(
+        _load_iqn(checkpoint, device), load_validated(Path(program)), make_veto(veto, veto_threshold, veto_penalty)
+    )
 
 
 def make_evolved_iqn(checkpoint: str, source: str, device: str = "cpu") -> RiskAdaptedModel:

@@ -68,6 +68,7 @@ OPTIONAL_SECTIONS: dict[str, set[str]] = {
         "seed",
         "checkpoint_seed",
         "veto_threshold",
+        "veto_penalty",
         *PGM_SIZE_KEYS,
     },
 }
@@ -114,6 +115,14 @@ def _check_safety(safety: dict[str, Any] | None, path: Path) -> None:
     target = (safety or {}).get("target", PrivilegedDistillConfig.safety_target)
     if target not in SAFETY_TARGETS:
         raise ValueError(f"--preset {path}: safety.target must be one of {list(SAFETY_TARGETS)}, got {target!r}")
+    penalty = (safety or {}).get("veto_penalty", 0.0)
+    per_world = penalty if isinstance(penalty, dict) else {"": penalty}
+    for world, value in per_world.items():
+        key = f"safety.veto_penalty.{world}" if world else "safety.veto_penalty"
+        if world and world not in ("maritime", "terrestrial"):
+            raise ValueError(f"--preset {path}: safety.veto_penalty names an unknown world {world!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < float("inf"):
+            raise ValueError(f"--preset {path}: {key} must be a number >= 0 (or one per world), got {value!r}")
 
 
 def _check_evolve(data: dict[str, Any], seeds: list[int], path: Path) -> None:
@@ -304,7 +313,7 @@ def plan(
             argv += ["--no-progress", *_flags(safety, flags)]
             outputs = [folder / "pgm.pt", folder / "validation.json"]
             units.append(Unit(f"{env}/safety", "safety", argv, [behaviour], outputs, folder, out=out))
-            veto = {"veto": str(folder / "pgm.pt"), "veto_threshold": float(safety.get("veto_threshold", 0.5))}
+            veto = _veto_kwargs(folder / "pgm.pt", safety, env)
 
         phase1_algo = "pgm_iqn" if "pgm_iqn" in train["algos"] else "iqn"
         folder = root / "evolve"
@@ -375,6 +384,17 @@ def _ga_unit(env: str, folder: Path, evolve: dict[str, Any], phase1_model: Path,
     return Unit(f"{env}/evolve", "evolve", argv, [phase1_model], outputs, folder, compare, out=out)
 
 
+def _veto_kwargs(pgm: Path, safety: dict[str, Any], env: str) -> dict[str, Any]:
+    """The veto's method keywords from the safety section (the penalty, one number or one per world, only where set,
+    so earlier runs keep their configuration hashes)."""
+    veto: dict[str, Any] = {"veto": str(pgm), "veto_threshold": float(safety.get("veto_threshold", 0.5))}
+    penalty = safety.get("veto_penalty", 0.0)
+    penalty = penalty.get(env, 0.0) if isinstance(penalty, dict) else penalty
+    if penalty:
+        veto["veto_penalty"] = float(penalty)
+    return veto
+
+
 def _search_unit(
     env: str, folder: Path, program: Path, evolve: dict[str, Any], models: list[Path], out: Path, veto: dict[str, Any]
 ) -> Unit:
@@ -384,6 +404,8 @@ def _search_unit(
     inputs = list(models)
     if veto:  # the flags only then, so a search without the veto keeps its configuration hash
         argv += ["--veto", veto["veto"], "--veto-threshold", str(veto["veto_threshold"])]
+        if "veto_penalty" in veto:
+            argv += ["--veto-penalty", str(veto["veto_penalty"])]
         inputs.append(Path(veto["veto"]))
     flags = {
         "population": "--population",
@@ -435,7 +457,12 @@ def _finalists_table(search: dict[str, Any]) -> str:
     finals = search["finalists"]
     paired = finals.get("paired_vs_reference", {})
     veto = search.get("veto")
-    played_under = "" if not veto else f" under the collision veto (threshold {veto['threshold']:g})"
+    played_under = (
+        ""
+        if not veto
+        else f" under the collision veto (threshold {veto['threshold']:g}"
+        + (f", risk penalty {veto['penalty']:g})" if veto.get("penalty") else ")")
+    )
     rows = [
         f"Low-noise search: {search['candidates_played']} candidates played{played_under} in "
         f"{search['search_seconds']:.0f} s, "

@@ -165,6 +165,14 @@ class Episodes:
         }
 
 
+def _veto_record(pgm: str, threshold: float, penalty: float) -> dict[str, Any]:
+    """The JSON form of a veto (the penalty only where set, so earlier searches' records and hashes stay)."""
+    record: dict[str, Any] = {"pgm": str(pgm), "threshold": float(threshold)}
+    if penalty:
+        record["penalty"] = float(penalty)
+    return record
+
+
 class EpisodeRunner:
     """
     Plays risk adapters with fixed Phase-1 checkpoints on a scenario set, in this process (one torch thread).
@@ -175,6 +183,7 @@ class EpisodeRunner:
     :param veto: A ``pgm.pt`` with a safety head whose collision veto acts in every episode (GUIDER's deployed form,
         so candidates are ranked as they will be deployed), or ``None``.
     :param veto_threshold: Collision probability above which the veto takes an action out of the argmax.
+    :param veto_penalty: Weight of the collision probability under the threshold (``SafetyVeto``'s ``penalty``).
     """
 
     def __init__(
@@ -184,6 +193,7 @@ class EpisodeRunner:
         device: str = "cpu",
         veto: str | None = None,
         veto_threshold: float = 0.5,
+        veto_penalty: float = 0.0,
     ) -> None:
         from sb3_guider.evaluation.methods import make_veto
 
@@ -194,7 +204,9 @@ class EpisodeRunner:
         self.device = device
         self.veto = None if veto is None else str(veto)
         self.veto_threshold = float(veto_threshold)
-        self._veto = make_veto(self.veto, self.veto_threshold)  # a missing file or a PGM without safety head: now
+        self.veto_penalty = float(veto_penalty)
+        # a missing file, a PGM without safety head or a bad penalty: now
+        self._veto = make_veto(self.veto, self.veto_threshold, self.veto_penalty)
         self._models: dict[str, Any] = {}
         self._worlds: dict[str, Any] = {}
 
@@ -254,7 +266,7 @@ class EpisodeRunner:
         """JSON form."""
         described: dict[str, Any] = {"checkpoints": self.checkpoints, "scenarios": self.scenarios.describe()}
         if self.veto is not None:  # absent without a veto, so searches of earlier versions resume
-            described["veto"] = {"pgm": self.veto, "threshold": self.veto_threshold}
+            described["veto"] = _veto_record(self.veto, self.veto_threshold, self.veto_penalty)
         return described
 
 
@@ -687,6 +699,7 @@ def run_search(
     max_steps: int = 360,
     veto: str | None = None,
     veto_threshold: float = 0.5,
+    veto_penalty: float = 0.0,
 ) -> dict[str, Any]:
     """
     The whole search: pilot (measured noise chooses the episodes), GA over structure with tuned constants, held-out
@@ -710,6 +723,7 @@ def run_search(
     :param veto: A ``pgm.pt`` with a safety head: every episode (pilot, search, held-out) is played under its
         collision veto, as GUIDER deploys the winner; ``None`` plays without one.
     :param veto_threshold: The veto's threshold.
+    :param veto_penalty: The veto's risk penalty under the threshold.
     """
     from pathlib import Path
 
@@ -728,7 +742,7 @@ def run_search(
     started = time.perf_counter()
 
     def runner_on(scenarios: ScenarioSet) -> EpisodeRunner:
-        return EpisodeRunner(checkpoints, scenarios, veto=veto, veto_threshold=veto_threshold)
+        return EpisodeRunner(checkpoints, scenarios, veto=veto, veto_threshold=veto_threshold, veto_penalty=veto_penalty)
 
     # 1. Pilot: the noise of a paired difference on the search scenarios chooses the number of seeds.
     pilot_path = folder / "noise.json"
@@ -807,7 +821,7 @@ def run_search(
     (folder / "winner" / "best_risk_alpha.py").write_text(f"# winner of the held-out re-score: {finals['winner']}\n" + winner)
     summary = {
         "world": world,
-        "veto": None if veto is None else {"pgm": str(veto), "threshold": float(veto_threshold)},
+        "veto": None if veto is None else _veto_record(veto, veto_threshold, veto_penalty),
         "noise": noise,
         "search_seconds": round(search_seconds, 1),
         "total_seconds": round(total_seconds, 1),
@@ -883,6 +897,7 @@ def prove(
     filename: str = "proof.json",
     veto: str | None = None,
     veto_threshold: float = 0.5,
+    veto_penalty: float = 0.0,
 ) -> dict[str, Any]:
     """
     The final comparison on the world's test scenarios (``EVALUATION_SEEDS``, the test protocol's seed blocks):
@@ -900,6 +915,7 @@ def prove(
     :param filename: File name of the result in ``out``.
     :param veto: A ``pgm.pt`` with a safety head whose collision veto acts for every rule (GUIDER's deployed form).
     :param veto_threshold: The veto's threshold.
+    :param veto_penalty: The veto's risk penalty under the threshold.
     """
     from pathlib import Path
 
@@ -917,7 +933,7 @@ def prove(
         del methods["art"]
     per_checkpoint: dict[str, list[Episodes]] = {name: [] for name in methods}
     for checkpoint in checkpoints:
-        runner = EpisodeRunner([checkpoint], scenarios, veto=veto, veto_threshold=veto_threshold)
+        runner = EpisodeRunner([checkpoint], scenarios, veto=veto, veto_threshold=veto_threshold, veto_penalty=veto_penalty)
         for name, make in methods.items():
             per_checkpoint[name].append(runner.run(make))
     scores = {name: np.concatenate([e.scores for e in runs]) for name, runs in per_checkpoint.items()}
@@ -933,7 +949,7 @@ def prove(
         "world": world,
         "scenarios": scenarios.describe(),
         "checkpoints": list(checkpoints),
-        "veto": None if veto is None else {"pgm": str(veto), "threshold": float(veto_threshold)},
+        "veto": None if veto is None else _veto_record(veto, veto_threshold, veto_penalty),
         "episodes_per_method": len(scores["evolved"]),
         "table": table,
         "evolved_minus": paired,

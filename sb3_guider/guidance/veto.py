@@ -5,7 +5,11 @@ overrides a few per cent of the decisions lowers collisions far more than replac
 :class:`SafetyVeto` is a ``q_value_hook`` of :class:`~sb3_guider.iqn.policies.IQNPolicy`: for every sample it
 marks the actions whose collision probability exceeds ``threshold`` and sets their values to ``-inf``, so the
 policy takes its own best action among the safe ones (the "best action under the risk threshold"). Where every
-action is flagged, only the least risky ones stay (a tie keeps the agent's own choice among them).
+action is flagged, only the least risky ones stay (a tie keeps the agent's own choice among them). With a ``penalty``
+the risk under the threshold counts too: the allowed actions are ranked by their value minus ``penalty`` times the
+collision probability, in units of the state's value range, so a robot turns away while the danger is still rising
+(on Maritime 89 % of the collisions under the hard veto came after every action had passed the threshold, the
+chosen action's probability rising over the five decisions before).
 
 Sources of the collision probability (:class:`CollisionRisk`):
 
@@ -66,13 +70,18 @@ class SafetyVeto:
 
     :param risk: Source of the per-action collision probability.
     :param threshold: An action is vetoed when its probability exceeds this value, in ``(0, 1)``.
+    :param penalty: ``beta >= 0``: the allowed actions get the values ``Q - beta * (max Q - min Q) * p``, the range
+        over the allowed actions of each state, ``p`` the collision probability; ``0`` leaves them as they are.
     """
 
-    def __init__(self, risk: CollisionRisk, threshold: float = 0.5) -> None:
+    def __init__(self, risk: CollisionRisk, threshold: float = 0.5, penalty: float = 0.0) -> None:
         if not 0.0 < float(threshold) < 1.0:
             raise ValueError(f"veto threshold must be in (0, 1), got {threshold!r}")
+        if not (np.isfinite(float(penalty)) and float(penalty) >= 0.0):
+            raise ValueError(f"veto penalty must be a finite number >= 0, got {penalty!r}")
         self.risk = risk
         self.threshold = float(threshold)
+        self.penalty = float(penalty)
         self.decisions = 0
         self.overrides = 0
         self.last_probability: np.ndarray | None = None
@@ -94,18 +103,33 @@ class SafetyVeto:
         """``(n, 9)`` actions left after this veto."""
         return self.allowed_actions(probability, self.threshold)
 
+    def penalised(self, values: np.ndarray, allowed: np.ndarray, probability: np.ndarray) -> np.ndarray:
+        """
+        ``(n, 9)`` values after the veto: ``-inf`` where not allowed, the allowed ones less the risk penalty.
+
+        :param values: ``(n, 9)`` the policy's values.
+        :param allowed: ``(n, 9)`` :meth:`allowed`.
+        :param probability: ``(n, 9)`` collision probabilities.
+        """
+        minus_inf = values.dtype.type(-np.inf)
+        if self.penalty > 0.0:
+            high = np.where(allowed, values, minus_inf).max(axis=1, keepdims=True)  # (n, 1)
+            low = np.where(allowed, values, np.inf).min(axis=1, keepdims=True)
+            values = values - (self.penalty * (high - low) * probability).astype(values.dtype)
+        return np.where(allowed, values, minus_inf)
+
     def __call__(self, obs: th.Tensor, q_values: th.Tensor) -> th.Tensor:
-        """Values with the vetoed actions at ``-inf``; ``obs (n, 39)``, ``q_values (n, 9)``."""
+        """Values with the vetoed actions at ``-inf`` (and the penalty); ``obs (n, 39)``, ``q_values (n, 9)``."""
         observation = obs.detach().cpu().numpy() if isinstance(obs, th.Tensor) else np.asarray(obs)
         probability = np.asarray(self.risk.collision_probability(observation), dtype=np.float64)  # (n, 9)
         self.last_probability = probability
         self.decisions += int(q_values.shape[0])
-        if q_values.device.type == "cpu" and not q_values.requires_grad:
+        if self.penalty > 0.0 or (q_values.device.type == "cpu" and not q_values.requires_grad):
             # In numpy: for 12 x 9 values the small torch operations below cost twice as much (~45 vs ~20 us here)
-            values = q_values.numpy()
-            vetoed_values = np.where(self.allowed(probability), values, values.dtype.type(-np.inf))
+            values = q_values.detach().cpu().numpy()
+            vetoed_values = self.penalised(values, self.allowed(probability), probability)
             self.overrides += int(np.count_nonzero(vetoed_values.argmax(axis=1) != values.argmax(axis=1)))
-            return th.from_numpy(vetoed_values)
+            return th.from_numpy(vetoed_values).to(q_values.device)
         allowed = th.as_tensor(self.allowed(probability), device=q_values.device)
         vetoed = q_values.masked_fill(~allowed, -th.inf)
         self.overrides += int((vetoed.argmax(dim=1) != q_values.argmax(dim=1)).sum())

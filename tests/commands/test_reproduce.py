@@ -430,8 +430,28 @@ def test_evolve_veto_plays_the_search_under_the_safety_stages_veto(tmp_path):
     pgm = tmp_path / "run" / "maritime" / "safety" / "pgm.pt"
     assert vetoed.argv[vetoed.argv.index("--veto") + 1] == str(pgm)
     assert vetoed.argv[vetoed.argv.index("--veto-threshold") + 1] == "0.4"
+    assert "--veto-penalty" not in vetoed.argv  # no penalty set: the argv (and hash) of earlier runs
     assert pgm in vetoed.inputs  # a new safety head is a new search
     assert "--veto" not in plain.argv and pgm not in plain.inputs  # without it the configuration hash is the old one
+
+
+@pytest.mark.parametrize(
+    ("penalty", "maritime"), [(6, 6.0), ({"maritime": 6, "terrestrial": 0}, 6.0), ({"maritime": 0, "terrestrial": 6}, None)]
+)
+def test_a_veto_penalty_reaches_the_search_and_every_vetoed_row(tmp_path, penalty, maritime):
+    safety = {"snapshots": 300, "veto_threshold": 0.4, "veto_penalty": penalty}
+    preset, _ = load_reproduce_preset(str(_preset(tmp_path, seeds=[0, 1], evolve={**MIX_SEARCH, "veto": True}, safety=safety)))
+    units = {unit.key: unit for unit in plan(preset, tmp_path / "run", ["maritime"], [0, 1], None)}
+    search = units["maritime/evolve"].argv
+    argv = units["maritime/evaluate"].argv
+    specs = [json.loads(argv[i + 1]) for i, a in enumerate(argv) if a == "--method-json"]
+    vetoed = [spec for spec in specs if "veto" in spec.get("kwargs", {})]
+    assert {spec["label"] for spec in vetoed} >= {"GUIDER"}
+    if maritime is None:  # no penalty in this world: the argv (and the hashes) of a run without one
+        assert "--veto-penalty" not in search and all("veto_penalty" not in spec["kwargs"] for spec in vetoed)
+    else:
+        assert search[search.index("--veto-penalty") + 1] == str(maritime)
+        assert all(spec["kwargs"]["veto_penalty"] == maritime for spec in vetoed)
 
 
 @pytest.mark.parametrize(
@@ -443,6 +463,10 @@ def test_evolve_veto_plays_the_search_under_the_safety_stages_veto(tmp_path):
         ({"safety": {"d_model": 30}}, "safety: the PGM's d_model must be a multiple of its 4 attention heads, got 30"),
         ({"safety": {"n_layers": 0}}, "safety: the PGM's n_layers must be a positive integer, got 0"),
         ({"safety": {"target": "collided"}}, "safety.target must be one of ['doomed', 'risk'], got 'collided'"),
+        ({"safety": {"veto_penalty": -1}}, "safety.veto_penalty must be a number >= 0 (or one per world), got -1"),
+        ({"safety": {"veto_penalty": "high"}}, "safety.veto_penalty must be a number >= 0 (or one per world), got 'high'"),
+        ({"safety": {"veto_penalty": {"maritime": -2}}}, "safety.veto_penalty.maritime must be a number >= 0"),
+        ({"safety": {"veto_penalty": {"mars": 1}}}, "safety.veto_penalty names an unknown world 'mars'"),
     ],
 )
 def test_bad_safety_sections_are_rejected(tmp_path, changes, message):

@@ -24,16 +24,21 @@ def _search(tmp_path, veto):
 @pytest.mark.parametrize(
     ("veto", "flags", "played"),
     [
-        ({"pgm": "safety/pgm.pt", "threshold": 0.4}, [], ("safety/pgm.pt", 0.4)),  # the search's veto
-        ({"pgm": "safety/pgm.pt", "threshold": 0.4}, ["--veto", "other.pt", "--veto-threshold", "0.6"], ("other.pt", 0.6)),
-        (None, [], (None, 0.5)),  # a search without the veto proves without it
+        ({"pgm": "safety/pgm.pt", "threshold": 0.4}, [], ("safety/pgm.pt", 0.4, 0.0)),  # the search's veto
+        ({"pgm": "safety/pgm.pt", "threshold": 0.4, "penalty": 6.0}, [], ("safety/pgm.pt", 0.4, 6.0)),
+        (
+            {"pgm": "safety/pgm.pt", "threshold": 0.4, "penalty": 6.0},
+            ["--veto", "other.pt", "--veto-threshold", "0.6", "--veto-penalty", "2"],
+            ("other.pt", 0.6, 2.0),
+        ),
+        (None, [], (None, 0.5, 0.0)),  # a search without the veto proves without it
     ],
 )
 def test_prove_plays_under_the_searchs_veto_unless_told_otherwise(tmp_path, monkeypatch, capsys, veto, flags, played):
     calls = []
 
-    def fake_prove(world, program, constant, checkpoints, trials, out, offset, with_art, name, veto, threshold):
-        calls.append((program, constant, veto, threshold))
+    def fake_prove(world, program, constant, checkpoints, trials, out, offset, with_art, name, veto, threshold, penalty):
+        calls.append((program, constant, veto, threshold, penalty))
         return {"table": {}, "evolved_minus": {}}
 
     monkeypatch.setattr(risk_search, "prove", fake_prove)

@@ -46,6 +46,25 @@ def test_veto_takes_the_best_safe_action_and_keeps_the_least_risky_when_none_is_
         SafetyVeto(FixedRisk(risk), threshold=1.0)
 
 
+def test_veto_penalty_trades_value_for_risk_under_the_threshold():
+    # state 0: the favourite (3.0) carries p = 0.4, under the threshold; the runner-up (2.5) is safe; the range is 3
+    risk = np.zeros((2, 9))
+    risk[:, 2], risk[:, 6] = 0.4, 0.9
+    q = th.zeros(2, 9)
+    q[:, 2], q[:, 4], q[:, 6] = 3.0, 2.5, 9.0  # action 6 is vetoed whatever its value
+    chosen = {}
+    for penalty in (0.0, 0.3, 1.0):
+        veto = SafetyVeto(FixedRisk(risk), threshold=0.5, penalty=penalty)
+        values = veto(th.zeros(2, 39), q)
+        assert th.isinf(values[:, 6]).all() and values[0, 4] == 2.5  # a safe action keeps its value
+        chosen[penalty] = values.argmax(dim=1).tolist()
+    # 3 - 0.3 * 3 * 0.4 = 2.64 still beats 2.5; 3 - 1.0 * 3 * 0.4 = 1.8 does not
+    assert chosen == {0.0: [2, 2], 0.3: [2, 2], 1.0: [4, 4]}
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="penalty"):
+            SafetyVeto(FixedRisk(risk), penalty=bad)
+
+
 def _synthetic(n: int, seed: int):
     """Observations with one obstacle ahead at a random range; accelerating or going straight within 3 m dooms."""
     rng = np.random.default_rng(seed)

@@ -37,6 +37,9 @@ safety:
   n_layers: 1              # episodes on Maritime) and inside the 0.2 ms decision-time target (reports/guider/)
   d_ff: 64
   veto_threshold: 0.5
+  veto_penalty:            # the allowed actions ranked by Q - penalty (max Q - min Q) p: a robot turns away while
+    maritime: 6            # the risk under the threshold still rises; probes of 400 episodes, against the hard veto:
+    terrestrial: 2         # Maritime +8.5 pp TSR / -2.4 pp CR, Terrestrial +3.0 / -0.6 (reports/guider/)
 evolve:                    # the low-noise search (guider risk-search search), not the paper's GA on one checkpoint
   search: mix
   checkpoint_seeds: [0, 1] # whose PGM-IQN plays every candidate (common random numbers across both)
