@@ -15,7 +15,10 @@ one world, deterministic, one torch thread), on real Maritime observations: a wo
 - ``guider_uncertainty`` / ``guider_uncertainty_veto_default``: IQN + a program that reads ``U(s)`` (the seed of the
   guider preset's Terrestrial winner when the search plays under the veto), without and with the default-size veto:
   ``U(s)`` needs the risk-neutral quantiles, a second forward pass of the network per decision (the explicit pass,
-  its fractions embedded once per batch; the adapter decodes one view per batch for a rule that reads only ``U(s)``).
+  its fractions embedded once per batch; the adapter decodes one view per batch for a rule that reads only ``U(s)``);
+- ``guider_goal_penalty_veto_default``: IQN + the clearance and goal-distance sigmoid (the seed of the guider preset's
+  Terrestrial winner since the search plays under the penalised veto) + the default-size veto with a risk penalty
+  (``SafetyVeto(..., penalty=2)``, the preset's Terrestrial value).
 
 Every repeat times a block of calls of each variant in turn (the order rotates), so that machine noise hits all
 alike; the medians over repeats are reported, with the ratio of each variant to ``iqn`` timed in the same run, by the
@@ -60,6 +63,9 @@ PGM_SIZES = {"default": {}, "d64_l2": {"d_model": 64, "n_layers": 2}}
 #: A program that reads U(s): the library's seed that the guider preset's Terrestrial winner was tuned from (the
 #: cost does not depend on the constants: U(s) needs the risk-neutral quantiles whatever they are).
 UNCERTAINTY_PROGRAM = dict(PARAMETRIC_SEEDS)["art_uncertainty"]
+#: A program that reads the observation only (clearance and goal distance): the seed of the Terrestrial winner since
+#: the search plays under the penalised veto.
+GOAL_PROGRAM = dict(PARAMETRIC_SEEDS)["sigmoid_goal_distance"]
 
 
 def observation_batches(n_robots: int, n_batches: int = 8, seed: int = 0) -> list[np.ndarray]:
@@ -103,6 +109,9 @@ def make_variants(seed: int = 0) -> dict[str, RiskAdaptedModel]:
             variants["guider_uncertainty"] = RiskAdaptedModel(iqn(), load_validated(UNCERTAINTY_PROGRAM))
             variants["guider_uncertainty_veto_default"] = RiskAdaptedModel(
                 iqn(), load_validated(UNCERTAINTY_PROGRAM), SafetyVeto(PGMSafetyRisk(pgm))
+            )
+            variants["guider_goal_penalty_veto_default"] = RiskAdaptedModel(
+                iqn(), load_validated(GOAL_PROGRAM), SafetyVeto(PGMSafetyRisk(pgm), penalty=2.0)
             )
     return variants
 

@@ -1,9 +1,10 @@
-# Evolved by `guider evolve`: individual g0-6, fitness 0.7237323965097403, metrics {'se': 0.01741449454936869, 'tsr': 0.9875, 'cr': 0.0020833333333333333, 'act': 31.152112418831166, 'episodes': 80.0, 'seconds': 36.61, 'tuning_trials': 3.0}.
-LOW = 0.40436
-HIGH = 0.54922
-MID = 4.62519
-WIDTH = 1.07764
+# Evolved by `guider evolve`: individual g0-4, fitness 0.7321006794131795, metrics {'se': 0.015674338013435055, 'tsr': 0.9875, 'cr': 0.0013888888888888887, 'act': 30.314585137085135, 'episodes': 80.0, 'seconds': 11.23, 'tuning_trials': 3.0}.
+LOW = 0.26376
+HIGH = 0.82839
+MID = 4.3081
+WIDTH = 7.09353
+GOAL = 6.65863
 
 def risk_alpha(s):
-    z = max(-30.0, min(30.0, (MID - s.uncertainty) / WIDTH))
+    z = max(-30.0, min(30.0, (min(s.min_clearance, 100.0) - MID) / WIDTH + max(0.0, GOAL - s.goal_distance) / GOAL))
     return max(0.0, min(1.0, LOW + (HIGH - LOW) / (1.0 + math.exp(-z))))
