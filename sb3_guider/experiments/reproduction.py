@@ -457,12 +457,10 @@ def _finalists_table(search: dict[str, Any]) -> str:
     finals = search["finalists"]
     paired = finals.get("paired_vs_reference", {})
     veto = search.get("veto")
-    played_under = (
-        ""
-        if not veto
-        else f" under the collision veto (threshold {veto['threshold']:g}"
-        + (f", risk penalty {veto['penalty']:g})" if veto.get("penalty") else ")")
-    )
+    played_under = ""
+    if veto:
+        penalty = f", risk penalty {veto['penalty']:g}" if veto.get("penalty") else ""
+        played_under = f" under the collision veto (threshold {veto['threshold']:g}{penalty})"
     rows = [
         f"Low-noise search: {search['candidates_played']} candidates played{played_under} in "
         f"{search['search_seconds']:.0f} s, "

@@ -4,6 +4,7 @@ import ast
 import dataclasses
 import math
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ from sb3_guider.evolution.risk import FunctionRisk
 
 # Child limits small enough that the bombs are stopped quickly.
 FAST = SandboxLimits(wall_seconds=8.0, cpu_seconds=1.0, memory_mb=128.0, n_situations=40)
-SENTINEL = Path("/tmp/guider_sandbox_sentinel_should_not_exist")
+SENTINEL = Path(tempfile.gettempdir()) / "guider_sandbox_sentinel_should_not_exist"
 
 
 def program(body: str, header: str = "def risk_alpha(s):") -> str:
